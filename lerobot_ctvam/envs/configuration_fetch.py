@@ -1,0 +1,93 @@
+"""``--env.type=fetch``: LeRobot's config for the Fetch suite, shared by lerobot-eval and ctvam-record."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_ctvam.envs.fetch import (
+    ACTION_NAMES,
+    CAMERAS,
+    EPISODE_LENGTH,
+    FPS,
+    STATE_NAMES,
+    check_image_size,
+    create_fetch_envs,
+    parse_tasks,
+)
+
+
+@EnvConfig.register_subclass("fetch")
+@dataclass
+class FetchEnvConfig(EnvConfig):
+    """gymnasium-robotics Fetch tasks with an outside and a wrist camera.
+
+    ``task`` is one task or a comma-separated list of ``reach``, ``push``, ``pick_and_place``,
+    ``slide``; lerobot-eval reports each as its own suite plus the overall success.
+    """
+
+    task: str = "reach,push,pick_and_place"
+    fps: int = FPS
+    episode_length: int = EPISODE_LENGTH
+    # Size of both camera views, as the policy sees them and as ctvam-record stores them.
+    observation_height: int = 96
+    observation_width: int = 96
+    # Size of lerobot-eval's rollout videos (external camera only).
+    visualization_height: int = 256
+    visualization_width: int = 256
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_NAMES),))}
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            **{f"pixels/{view}": f"{OBS_IMAGES}.{view}" for view in CAMERAS},
+        }
+    )
+
+    def __post_init__(self):
+        parse_tasks(self.task)
+        if self.fps != FPS:
+            raise ValueError(f"Fetch runs at {FPS} fps (its physics step is fixed), got fps={self.fps}.")
+        if self.episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {self.episode_length}.")
+        check_image_size("observation", self.observation_height, self.observation_width)
+        check_image_size("visualization", self.visualization_height, self.visualization_width)
+        image_shape = (self.observation_height, self.observation_width, 3)
+        for view in CAMERAS:
+            self.features[f"pixels/{view}"] = PolicyFeature(type=FeatureType.VISUAL, shape=image_shape)
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_NAMES),))
+
+    @property
+    def tasks(self) -> list[str]:
+        return parse_tasks(self.task)
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "visualization_height": self.visualization_height,
+            "visualization_width": self.visualization_width,
+            "episode_length": self.episode_length,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        return create_fetch_envs(self.task, n_envs, use_async_envs, **self.gym_kwargs)
+
+    def dataset_features(self) -> dict[str, dict]:
+        """``LeRobotDataset.create`` features under the policy-side keys this env's observations map to."""
+        features = {}
+        for env_key, feature in self.features.items():
+            key = self.features_map[env_key]
+            if feature.type is FeatureType.VISUAL:
+                features[key] = {"dtype": "video", "shape": feature.shape, "names": ["height", "width", "channels"]}
+            else:
+                names = ACTION_NAMES if key == ACTION else STATE_NAMES
+                features[key] = {"dtype": "float32", "shape": feature.shape, "names": names}
+        return features

@@ -1,0 +1,203 @@
+"""The Fetch MuJoCo suite as LeRobot sees it: two camera views, proprioception, a task sentence.
+
+Wraps gymnasium-robotics' Fetch tasks (v4) in a ``gym.Env`` shaped like LeRobot's own sim envs
+(LIBERO, Meta-World): observations are ``{"pixels": {"external", "gripper"}, "agent_pos"}`` so that
+``lerobot.envs.utils.preprocess_observation`` turns them into ``observation.images.external``,
+``observation.images.gripper`` and ``observation.state``. Object and goal positions stay out of the
+observation (the policy has to look); scripted experts read them through :meth:`FetchEnv.sim_state`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
+from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
+from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv
+
+
+@dataclass(frozen=True)
+class FetchTask:
+    env_cls: type
+    description: str
+
+
+TASKS: dict[str, FetchTask] = {
+    "reach": FetchTask(MujocoFetchReachEnv, "reach the red target"),
+    "push": FetchTask(MujocoFetchPushEnv, "push the block to the red target"),
+    "pick_and_place": FetchTask(MujocoFetchPickAndPlaceEnv, "pick up the block and place it at the red target"),
+    "slide": FetchTask(MujocoFetchSlideEnv, "slide the puck to the red target"),
+}
+
+FPS = 25  # Fetch's control rate: 20 substeps of 2 ms per step.
+EPISODE_LENGTH = 50  # Fetch's default max_episode_steps.
+# Camera names in gymnasium-robotics' Fetch XML (robot.xml), keyed by our view names.
+CAMERAS = {"external": "external_camera_0", "gripper": "gripper_camera_rgb"}
+# The offscreen framebuffer is sized to the largest requested image; software EGL here fails to
+# allocate one between 8192 and 16384 px, so we refuse anything above this well-tested bound.
+MAX_IMAGE_SIZE = 2048
+STATE_NAMES = [
+    "grip_x", "grip_y", "grip_z",
+    "finger_r", "finger_l",
+    "grip_vx", "grip_vy", "grip_vz",
+    "finger_r_vel", "finger_l_vel",
+]  # fmt: skip
+ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
+
+
+def parse_tasks(task: str | Sequence[str]) -> list[str]:
+    """``"reach,push"`` -> ``["reach", "push"]``, rejecting names that are not Fetch tasks."""
+    names = [t.strip() for t in task.split(",")] if isinstance(task, str) else [t.strip() for t in task]
+    names = [t for t in names if t]
+    if not names:
+        raise ValueError(f"No Fetch task given; choose from {sorted(TASKS)}.")
+    unknown = [t for t in names if t not in TASKS]
+    if unknown:
+        raise ValueError(f"Unknown Fetch task(s) {unknown}; choose from {sorted(TASKS)}.")
+    return names
+
+
+def check_image_size(name: str, height: int, width: int) -> None:
+    for side, value in (("height", height), ("width", width)):
+        if not isinstance(value, int) or not 0 < value <= MAX_IMAGE_SIZE:
+            raise ValueError(
+                f"{name} {side}={value!r} cannot be rendered by the Fetch cameras: "
+                f"it must be an integer in [1, {MAX_IMAGE_SIZE}] (the offscreen framebuffer limit)."
+            )
+
+
+@dataclass(frozen=True)
+class SimState:
+    """Privileged simulator state for scripted experts (never shown to the policy)."""
+
+    grip_pos: np.ndarray  # (3,) gripper site position, metres
+    finger_width: float  # sum of both finger joints, 0 (closed) .. 0.1 (open), metres
+    object_pos: np.ndarray | None  # (3,) block/puck centre; None for reach
+    goal: np.ndarray  # (3,) target position
+
+
+class FetchEnv(gym.Env):
+    """One Fetch task with two RGB views and a 10-D proprio state.
+
+    The episode terminates on Fetch's ``is_success`` (like LeRobot's LIBERO and Meta-World envs) and
+    is truncated after ``episode_length`` steps. Actions are Fetch's own: ``[dx, dy, dz, gripper]`` in
+    [-1, 1], where ``dx..dz`` move the gripper by up to 5 cm per step and ``gripper`` > 0 opens it.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+
+    def __init__(
+        self,
+        task: str,
+        observation_height: int = 96,
+        observation_width: int = 96,
+        visualization_height: int = 256,
+        visualization_width: int = 256,
+        episode_length: int = EPISODE_LENGTH,
+    ):
+        super().__init__()
+        tasks = parse_tasks(task)
+        if len(tasks) != 1:
+            raise ValueError(f"FetchEnv runs one task, got {tasks}; use create_fetch_envs for several.")
+        self.task = tasks[0]
+        check_image_size("observation", observation_height, observation_width)
+        check_image_size("visualization", visualization_height, visualization_width)
+        if episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {episode_length}.")
+        self.task_description = TASKS[self.task].description
+        self.render_mode = "rgb_array"
+        self._max_episode_steps = episode_length  # read by lerobot-eval's rollout loop
+        # gymnasium-robotics sizes the offscreen framebuffer from width/height: make it fit both renderers.
+        self._sim = TASKS[self.task].env_cls(
+            width=max(observation_width, visualization_width),
+            height=max(observation_height, visualization_height),
+        )
+        self._camera_renderer = mujoco.Renderer(self._sim.model, observation_height, observation_width)
+        self._video_renderer = mujoco.Renderer(self._sim.model, visualization_height, visualization_width)
+        self._steps = 0
+        self._goal_obs: dict[str, np.ndarray] = {}
+
+        image = spaces.Box(0, 255, shape=(observation_height, observation_width, 3), dtype=np.uint8)
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Dict({view: image for view in CAMERAS}),
+                "agent_pos": spaces.Box(-np.inf, np.inf, shape=(len(STATE_NAMES),), dtype=np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(len(ACTION_NAMES),), dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._goal_obs, _ = self._sim.reset(seed=seed)
+        # Moves the red target site onto the freshly sampled goal (gymnasium-robotics does this only
+        # when its own renderer runs); the goal is fixed for the episode, so once per reset suffices.
+        self._sim._render_callback()
+        self._steps = 0
+        return self._observe(), {"is_success": False, "task": self.task}
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"Fetch actions have shape {self.action_space.shape}, got {action.shape}.")
+        self._goal_obs, reward, _, _, sim_info = self._sim.step(action)
+        self._steps += 1
+        is_success = bool(sim_info["is_success"])
+        truncated = self._steps >= self._max_episode_steps
+        info = {"is_success": is_success, "task": self.task}
+        return self._observe(), float(reward), is_success, truncated, info
+
+    def render(self) -> np.ndarray:
+        """External view at the visualization size, for lerobot-eval's videos."""
+        return self._render(self._video_renderer, CAMERAS["external"])
+
+    def sim_state(self) -> SimState:
+        grip_pos, object_pos, _, fingers, *_ = self._sim.generate_mujoco_observations()
+        has_object = self._sim.has_object
+        return SimState(
+            grip_pos=grip_pos.copy(),
+            finger_width=float(fingers.sum()),
+            object_pos=self._goal_obs["achieved_goal"].copy() if has_object else None,
+            goal=self._goal_obs["desired_goal"].copy(),
+        )
+
+    def close(self):
+        self._camera_renderer.close()
+        self._video_renderer.close()
+        self._sim.close()
+
+    def _render(self, renderer: mujoco.Renderer, camera: str) -> np.ndarray:
+        renderer.update_scene(self._sim.data, camera=camera)
+        return renderer.render().copy()
+
+    def _observe(self) -> dict[str, Any]:
+        grip_pos, _, _, fingers, _, _, _, grip_vel, finger_vel = self._sim.generate_mujoco_observations()
+        state = np.concatenate([grip_pos, fingers, grip_vel, finger_vel]).astype(np.float32)
+        pixels = {view: self._render(self._camera_renderer, camera) for view, camera in CAMERAS.items()}
+        return {"pixels": pixels, "agent_pos": state}
+
+
+def create_fetch_envs(
+    task: str,
+    n_envs: int,
+    use_async_envs: bool = False,
+    **env_kwargs,
+) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    """``{task: {0: VectorEnv of n_envs FetchEnv}}``, one suite per task so lerobot-eval reports each."""
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be at least 1, got {n_envs}.")
+    envs = {}
+    for name in parse_tasks(task):
+        fns: list[Callable[[], FetchEnv]] = [lambda name=name: FetchEnv(name, **env_kwargs)] * n_envs
+        if use_async_envs and n_envs > 1:
+            # forkserver: each worker opens its own EGL context instead of inheriting the parent's.
+            envs[name] = {0: gym.vector.AsyncVectorEnv(fns, context="forkserver")}
+        else:
+            envs[name] = {0: gym.vector.SyncVectorEnv(fns)}
+    return envs

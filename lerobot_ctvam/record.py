@@ -1,0 +1,131 @@
+"""``ctvam-record``: scripted-expert demonstrations in the Fetch suite, written as a LeRobotDataset (v3).
+
+    ctvam-record --env.type=fetch --tasks=reach,push,pick_and_place --episodes_per_task=50 \\
+        --repo_id=local/fetch_mt --root=DIR --seed=0 [--env.observation_height=64 --env.observation_width=64]
+
+Only successful expert episodes are kept (failed ones are dropped and counted); episode seeds run
+``seed, seed+1, ...`` per task until enough succeed, so the same seed gives the same dataset. Frames
+use the keys, dtypes, image size and fps that ``--env.type=fetch`` gives lerobot-eval.
+"""
+
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from lerobot.configs import parser
+from lerobot.datasets import LeRobotDataset
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME
+from tqdm import tqdm
+
+from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig
+from lerobot_ctvam.envs.fetch import FetchEnv, parse_tasks
+from lerobot_ctvam.envs.fetch_experts import make_expert, run_expert_episode
+
+
+@dataclass
+class RecordConfig:
+    env: EnvConfig = field(default_factory=FetchEnvConfig)
+    # Comma-separated Fetch tasks to record; defaults to --env.task.
+    tasks: str | None = None
+    episodes_per_task: int = 50
+    repo_id: str = "local/fetch_mt"
+    # Dataset directory; defaults to $HF_LEROBOT_HOME/<repo_id>.
+    root: Path | None = None
+    seed: int = 0
+    # Replace a non-empty root instead of refusing to write there.
+    overwrite: bool = False
+    # Give up on a task after this many episode attempts per kept episode.
+    max_attempts_per_episode: int = 3
+
+    def __post_init__(self):
+        if not isinstance(self.env, FetchEnvConfig):
+            raise ValueError(f"ctvam-record records the Fetch suite only (--env.type=fetch), got {self.env.type!r}.")
+        if self.tasks is None:
+            self.tasks = self.env.task
+        parse_tasks(self.tasks)
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be at least 1, got {self.episodes_per_task}.")
+        for task in parse_tasks(self.tasks):
+            make_expert(task)  # fail now, not after recording the other tasks
+
+    @property
+    def dataset_root(self) -> Path:
+        return Path(self.root) if self.root is not None else HF_LEROBOT_HOME / self.repo_id
+
+
+def observation_to_frame(observation: dict[str, Any], env_cfg: FetchEnvConfig) -> dict[str, np.ndarray]:
+    """Map one FetchEnv observation onto dataset keys, the way lerobot-eval maps it onto policy keys."""
+    frame = {env_cfg.features_map[f"pixels/{view}"]: image for view, image in observation["pixels"].items()}
+    frame[env_cfg.features_map["agent_pos"]] = observation["agent_pos"]
+    return frame
+
+
+def _prepare_root(root: Path, overwrite: bool) -> None:
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"Output path {root} exists and is not a directory.")
+    if root.exists() and any(root.iterdir()):
+        if not overwrite:
+            raise ValueError(f"Output directory {root} is not empty; pass --overwrite=true to replace it.")
+        shutil.rmtree(root)
+    elif root.exists():
+        root.rmdir()  # LeRobotDataset.create wants to make the directory itself
+
+
+def record(cfg: RecordConfig) -> LeRobotDataset:
+    env_cfg: FetchEnvConfig = cfg.env
+    tasks = parse_tasks(cfg.tasks)
+    root = cfg.dataset_root
+    _prepare_root(root, cfg.overwrite)
+    dataset = LeRobotDataset.create(
+        repo_id=cfg.repo_id,
+        fps=env_cfg.fps,
+        features=env_cfg.dataset_features(),
+        root=root,
+        robot_type="fetch",
+        use_videos=True,
+    )
+    progress = tqdm(total=len(tasks) * cfg.episodes_per_task, desc="recording episodes", unit="ep")
+    try:
+        for task in tasks:
+            env = FetchEnv(task, **env_cfg.gym_kwargs)
+            kept = dropped = 0
+            try:
+                while kept < cfg.episodes_per_task:
+                    if kept + dropped >= cfg.max_attempts_per_episode * cfg.episodes_per_task:
+                        raise RuntimeError(
+                            f"The {task} expert succeeded in only {kept} of {kept + dropped} episodes."
+                        )
+                    steps, success = run_expert_episode(env, seed=cfg.seed + kept + dropped)
+                    if not success:
+                        dropped += 1
+                        continue
+                    for observation, action in steps:
+                        frame = observation_to_frame(observation, env_cfg)
+                        dataset.add_frame({**frame, ACTION: action, "task": env.task_description})
+                    dataset.save_episode()
+                    kept += 1
+                    progress.update()
+            finally:
+                env.close()
+            tqdm.write(f"{task}: kept {kept} episodes, dropped {dropped} failed expert episodes")
+    finally:
+        progress.close()
+        dataset.finalize()
+    return dataset
+
+
+@parser.wrap()
+def record_main(cfg: RecordConfig) -> None:
+    dataset = record(cfg)
+    print(f"Wrote {dataset.meta.total_episodes} episodes ({dataset.meta.total_frames} frames) to {dataset.root}")
+
+
+def main() -> None:
+    record_main()
+
+
+if __name__ == "__main__":
+    main()
