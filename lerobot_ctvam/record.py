@@ -9,10 +9,12 @@ use the keys, dtypes, image size and fps that ``--env.type=fetch`` gives lerobot
 """
 
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import draccus
 import numpy as np
 from lerobot.configs import parser
 from lerobot.datasets import LeRobotDataset
@@ -50,6 +52,8 @@ class RecordConfig:
             raise ValueError(f"episodes_per_task must be at least 1, got {self.episodes_per_task}.")
         for task in parse_tasks(self.tasks):
             make_expert(task)  # fail now, not after recording the other tasks
+        if _is_non_empty_dir(self.dataset_root) and not self.overwrite:
+            raise ValueError(f"Output directory {self.dataset_root} is not empty; pass --overwrite=true to replace it.")
 
     @property
     def dataset_root(self) -> Path:
@@ -63,10 +67,14 @@ def observation_to_frame(observation: dict[str, Any], env_cfg: FetchEnvConfig) -
     return frame
 
 
+def _is_non_empty_dir(path: Path) -> bool:
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"Output path {path} exists and is not a directory.")
+    return path.exists() and any(path.iterdir())
+
+
 def _prepare_root(root: Path, overwrite: bool) -> None:
-    if root.exists() and not root.is_dir():
-        raise ValueError(f"Output path {root} exists and is not a directory.")
-    if root.exists() and any(root.iterdir()):
+    if _is_non_empty_dir(root):
         if not overwrite:
             raise ValueError(f"Output directory {root} is not empty; pass --overwrite=true to replace it.")
         shutil.rmtree(root)
@@ -124,7 +132,11 @@ def record_main(cfg: RecordConfig) -> None:
 
 
 def main() -> None:
-    record_main()
+    try:
+        record_main()
+    except draccus.utils.ParsingError as e:
+        # Bad flags surface as ParsingError wrapping our ValueError: print the message, not the traceback.
+        sys.exit(f"ctvam-record: error: {e.__cause__ or e}")
 
 
 if __name__ == "__main__":

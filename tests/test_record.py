@@ -1,0 +1,125 @@
+"""ctvam-record: a LeRobotDataset v3 that matches the live env, is reproducible and refuses to clobber."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import draccus
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_ctvam.envs.fetch import TASKS, FetchEnv
+from lerobot_ctvam.record import RecordConfig, observation_to_frame, record
+
+SIZE = 32
+EXTERNAL, GRIPPER = "observation.images.external", "observation.images.gripper"
+ENV_ARGS = [f"--env.observation_height={SIZE}", f"--env.observation_width={SIZE}"]
+
+
+def make_config(root: Path, *args: str) -> RecordConfig:
+    return draccus.parse(RecordConfig, args=["--env.type=fetch", *ENV_ARGS, f"--root={root}", *args])
+
+
+def config_error(root: Path, *args: str) -> ValueError:
+    """The ValueError behind draccus' ParsingError for a rejected command line."""
+    with pytest.raises(draccus.utils.ParsingError) as error:
+        make_config(root, *args)
+    assert isinstance(error.value.__cause__, ValueError)
+    return error.value.__cause__
+
+
+def episode_arrays(dataset: LeRobotDataset, key: str) -> np.ndarray:
+    return np.stack(dataset.hf_dataset.with_format("numpy")[key])
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> tuple[RecordConfig, Path]:
+    root = tmp_path_factory.mktemp("rec") / "fetch_mt"
+    cfg = make_config(root, "--tasks=reach,push,pick_and_place", "--episodes_per_task=2", "--seed=7")
+    record(cfg)
+    return cfg, root
+
+
+def test_dataset_loads_with_both_views_state_action_and_tasks(recorded):
+    cfg, root = recorded
+    dataset = LeRobotDataset(cfg.repo_id, root=root)
+    assert dataset.meta.total_episodes == 6 and dataset.fps == 25
+    assert set(dataset.meta.video_keys) == {EXTERNAL, GRIPPER}
+    assert dataset.features[OBS_STATE]["dtype"] == "float32" and dataset.features[OBS_STATE]["shape"] == (10,)
+    assert dataset.features[ACTION]["dtype"] == "float32" and dataset.features[ACTION]["shape"] == (4,)
+    assert set(dataset.meta.tasks.index) == {TASKS[t].description for t in ("reach", "push", "pick_and_place")}
+    frame = dataset[len(dataset) - 1]
+    for key in (EXTERNAL, GRIPPER):
+        assert frame[key].shape == (3, SIZE, SIZE) and frame[key].dtype == torch.float32
+        assert 0.0 <= frame[key].min() and frame[key].max() <= 1.0 and frame[key].std() > 0
+    assert frame["task"] == TASKS["pick_and_place"].description
+
+
+def test_recorded_frames_match_the_live_env(recorded):
+    """Replay episode 0 (push, first seed) in a live env: same state, same images up to video compression."""
+    cfg, root = recorded
+    dataset = LeRobotDataset(cfg.repo_id, root=root)
+    push = [i for i in range(dataset.meta.total_episodes) if dataset.meta.episodes[i]["tasks"] == [TASKS["push"].description]]
+    episode = dataset.meta.episodes[push[0]]
+    start, length = episode["dataset_from_index"], episode["length"]
+    env = FetchEnv("push", **cfg.env.gym_kwargs)
+    try:
+        observation, _ = env.reset(seed=cfg.seed)
+        for step in range(length):
+            recorded_frame = dataset[start + step]
+            live = observation_to_frame(observation, cfg.env)
+            np.testing.assert_allclose(recorded_frame[OBS_STATE].numpy(), live[OBS_STATE], atol=1e-6)
+            for key in (EXTERNAL, GRIPPER):
+                live_image = torch.from_numpy(live[key]).permute(2, 0, 1).float() / 255
+                assert (recorded_frame[key] - live_image).abs().mean() < 0.03, (step, key)
+            observation, *_ = env.step(recorded_frame[ACTION].numpy())
+    finally:
+        env.close()
+
+
+def test_same_seed_gives_the_same_dataset(recorded, tmp_path):
+    cfg, root = recorded
+    again = tmp_path / "again"
+    record(make_config(again, "--tasks=reach,push,pick_and_place", "--episodes_per_task=2", "--seed=7"))
+    first, second = LeRobotDataset(cfg.repo_id, root=root), LeRobotDataset(cfg.repo_id, root=again)
+    for key in (OBS_STATE, ACTION, "episode_index", "task_index"):
+        np.testing.assert_array_equal(episode_arrays(first, key), episode_arrays(second, key))
+
+
+def test_refuses_non_empty_directory_unless_overwrite(tmp_path):
+    root = tmp_path / "busy"
+    root.mkdir()
+    (root / "notes.txt").write_text("keep me")
+    assert "not empty" in str(config_error(root, "--tasks=reach", "--episodes_per_task=1"))
+    record(make_config(root, "--tasks=reach", "--episodes_per_task=1", "--overwrite=true"))
+    assert not (root / "notes.txt").exists()
+    assert LeRobotDataset("local/fetch_mt", root=root).meta.total_episodes == 1
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--tasks=reach,fly"], "Unknown Fetch task"),
+        (["--tasks=slide"], "No scripted expert"),
+        (["--env.observation_height=0"], "observation height=0"),
+        (["--episodes_per_task=0"], "episodes_per_task"),
+    ],
+)
+def test_bad_arguments_raise_value_error(tmp_path, args, message):
+    assert message in str(config_error(tmp_path / "out", *args))
+
+
+def test_cli_prints_a_clear_error(tmp_path):
+    root = tmp_path / "busy"
+    root.mkdir()
+    (root / "x").write_text("")
+    cli = str(Path(sys.executable).with_name("ctvam-record"))
+    result = subprocess.run(
+        [cli, "--env.type=fetch", f"--root={root}"], capture_output=True, text=True, env={**os.environ}, timeout=120
+    )
+    assert result.returncode != 0
+    assert "not empty; pass --overwrite=true" in result.stderr and "Traceback" not in result.stderr
