@@ -1,0 +1,7 @@
+"""CT-VAM for LeRobot: importing this package registers ``--policy.type=ctvam`` and ``--env.type=fetch``."""
+
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+from lerobot_ctvam.processor_ctvam import TaskIdProcessorStep  # registers the step for loading processors
+from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig  # noqa: F401  (registers --env.type=fetch)
+
+__all__ = ["CTVAMConfig", "TaskIdProcessorStep"]

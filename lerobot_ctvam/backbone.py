@@ -1,0 +1,86 @@
+"""DINOv3 ViT backbone with layer taps: hidden states of chosen layers become visual memories."""
+
+import logging
+
+import torch
+from torch import Tensor, nn
+from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+
+logger = logging.getLogger(__name__)
+
+
+def dinov3_config_from(config: CTVAMConfig) -> DINOv3ViTConfig:
+    return DINOv3ViTConfig(
+        hidden_size=config.backbone_hidden_size,
+        num_hidden_layers=config.backbone_num_layers,
+        num_attention_heads=config.backbone_num_heads,
+        intermediate_size=config.backbone_intermediate_size,
+        use_gated_mlp=config.backbone_gated_mlp,
+        patch_size=config.backbone_patch_size,
+        num_register_tokens=config.backbone_num_registers,
+        image_size=config.image_size,
+    )
+
+
+def record_backbone_architecture(config: CTVAMConfig, vit_config: DINOv3ViTConfig) -> None:
+    """Write a loaded backbone's architecture into the CT-VAM config so the checkpoint can rebuild it offline."""
+    config.backbone_hidden_size = vit_config.hidden_size
+    config.backbone_num_layers = vit_config.num_hidden_layers
+    config.backbone_num_heads = vit_config.num_attention_heads
+    config.backbone_intermediate_size = vit_config.intermediate_size
+    config.backbone_gated_mlp = vit_config.use_gated_mlp
+    config.backbone_patch_size = vit_config.patch_size
+    config.backbone_num_registers = vit_config.num_register_tokens
+
+
+class DINOv3Taps(nn.Module):
+    """Runs a transformers DINOv3 ViT and returns the [cls; registers; patches] tokens of tapped layers."""
+
+    def __init__(self, config: CTVAMConfig, load_pretrained: bool):
+        super().__init__()
+        if load_pretrained and config.vision_backbone is not None:
+            self.vit = DINOv3ViTModel.from_pretrained(config.vision_backbone)
+            record_backbone_architecture(config, self.vit.config)
+        else:
+            self.vit = DINOv3ViTModel(dinov3_config_from(config))
+        if max(config.visual_layers) > config.backbone_num_layers:
+            raise ValueError(
+                f"visual_layers {config.visual_layers} exceed the backbone depth {config.backbone_num_layers}."
+            )
+        self.layers = list(config.visual_layers)
+        self.frozen = config.backbone_frozen
+        # Parts that never reach a tapped layer get no gradient: keep them out of the optimizer (and DDP).
+        unused = [self.vit.norm, *self.vit.model.layer[max(self.layers) :]]
+        for module in unused:
+            module.requires_grad_(False)
+        self.vit.embeddings.mask_token.requires_grad_(False)
+        if self.frozen:
+            self.vit.requires_grad_(False)
+            self.vit.eval()
+        elif config.vision_backbone is None:
+            logger.info("CT-VAM: DINOv3 backbone built with random weights; it is trained with the policy.")
+
+    @property
+    def hidden_size(self) -> int:
+        return self.vit.config.hidden_size
+
+    @property
+    def global_tokens(self) -> Tensor:
+        """(N0, d_b) register tokens (the class token when the ViT has no registers): query prototypes."""
+        emb = self.vit.embeddings
+        return emb.register_tokens[0] if self.vit.config.num_register_tokens > 0 else emb.cls_token[0]
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.frozen:
+            self.vit.eval()  # a frozen backbone never switches to training behaviour (drop-path, jitter)
+        return self
+
+    def forward(self, images: Tensor) -> Tensor:
+        """images (N, 3, S, S), normalised -> (N, L, 1 + R + P, d_b) tokens of the tapped layers."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            hidden = self.vit(pixel_values=images, output_hidden_states=True).hidden_states
+        # hidden[0] is the embedding output, hidden[i] the output of layer i.
+        return torch.stack([hidden[i] for i in self.layers], dim=1)

@@ -1,0 +1,272 @@
+"""Configuration of the CT-VAM policy (``--policy.type=ctvam``).
+
+Every model and sampler hyper-parameter lives here. Fields left at ``None`` are filled from the
+chosen ``preset`` ("paper" or "small"), so ``--policy.preset=small --policy.dim_model=320`` keeps the
+small preset but overrides its width.
+"""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+# LIBERO's camera keys (lerobot/envs/libero.py): agentview is the primary view, the wrist camera is image2.
+LIBERO_PRIMARY_KEY = "observation.images.image"
+LIBERO_WRIST_KEY = "observation.images.image2"
+# Last components of camera keys that name a wrist (hand-eye) camera, for auto-detection.
+WRIST_KEY_HINTS = ("wrist", "gripper", "hand", "image2", "eye_in_hand")
+
+PRESETS: dict[str, dict] = {
+    # DINOv3 ViT-S+/16 (4 registers, SwiGLU FFN, 28.7M) + a 6-layer TARS decoder at d=512: 68M in total.
+    "paper": dict(
+        image_size=224,
+        backbone_hidden_size=384,
+        backbone_num_layers=12,
+        backbone_num_heads=6,
+        backbone_intermediate_size=1536,
+        backbone_gated_mlp=True,
+        backbone_patch_size=16,
+        backbone_num_registers=4,
+        visual_layers=[2, 4, 6, 8, 10, 12],
+        dim_model=512,
+        n_heads=8,
+        dim_feedforward=2048,
+        n_fusion_blocks=3,
+    ),
+    # A DINOv3-architecture ViT at 96 px with 8 px patches, trainable from scratch on two CPU cores.
+    "small": dict(
+        image_size=96,
+        backbone_hidden_size=192,
+        backbone_num_layers=6,
+        backbone_num_heads=3,
+        backbone_intermediate_size=768,
+        backbone_gated_mlp=False,
+        backbone_patch_size=8,
+        backbone_num_registers=4,
+        visual_layers=[2, 4, 6],
+        dim_model=256,
+        n_heads=4,
+        dim_feedforward=1024,
+        n_fusion_blocks=1,
+    ),
+}
+
+
+@PreTrainedConfig.register_subclass("ctvam")
+@dataclass
+class CTVAMConfig(PreTrainedConfig):
+    """CT-VAM: dual-view ViT memories, wrist-query fusion, TARS decoder, rectified-flow action chunks.
+
+    Args:
+        preset: "paper" (DINOv3 ViT-S+/16, 68M parameters) or "small" (CPU-trainable). Fills every
+            architecture field left at None.
+        n_obs_steps: observation history T_o (frames of each camera and of the state).
+        chunk_size: action chunk length H.
+        n_action_steps: actions executed from each chunk by `select_action` before a new chunk is sampled.
+        primary_image_key / wrist_image_key: which camera is the primary (memory) view and which the wrist
+            (query) view. None: LIBERO's keys if present, else the key whose name hints at a wrist camera.
+            With a single camera, that view is both the query and the memory of the fusion.
+        tasks: task vocabulary for the one-hot task condition, in id order. Taken from the training
+            dataset when empty; saved with the checkpoint.
+        vision_backbone: hub id or local path of a transformers DINOv3 model to load weights from. None
+            builds the DINOv3 architecture below with random weights.
+        freeze_backbone: None freezes a pretrained backbone and trains a random one. True with a random
+            backbone is refused (a frozen random backbone is a silent failure).
+        image_size: square input resolution of the backbone (the processor resizes to it).
+        backbone_*: DINOv3 architecture (hidden size, depth, heads, FFN size, SwiGLU, patch, registers).
+        visual_layers: 1-based backbone layers tapped as visual memories, one per decoder layer, so the
+            decoder depth is len(visual_layers).
+        dim_model: policy width d. n_heads: attention heads of the decoder and the fusion.
+        dim_feedforward: hidden size of the decoder and fusion FFNs.
+        n_fusion_blocks: M_f wrist-query cross-attention blocks (weights shared across visual layers).
+        attention: "tars" (per-stream K/V and softmax, gated sum), "shared_softmax" (per-stream K/V, one
+            softmax over all streams, VLA-Adapter style) or "plain" (one K/V projection and one softmax
+            over all tokens: a flow-matching transformer without TARS).
+        num_action_queries: N_q learnable action queries (the aq stream).
+        learnable_action_queries: False keeps the register-initialised queries fixed (the paper's ablation).
+        action_query_noise_std: sigma_q of the noise added to the duplicated register prototypes.
+        gate_init: initial value of the learned gates gamma_aq and gamma_dense.
+        tau_min / tau_max: clip range of the Beta(2, 2) flow time during training.
+        num_inference_steps: N_FE Euler steps from noise (tau=0) to data (tau=1).
+        inference_autocast_bf16: run sampling under bf16 autocast (worth it on CPUs with AVX-512 bf16).
+    """
+
+    preset: Literal["paper", "small"] = "paper"
+
+    # Inputs / outputs
+    n_obs_steps: int = 1
+    chunk_size: int = 8
+    n_action_steps: int = 8
+    primary_image_key: str | None = None
+    wrist_image_key: str | None = None
+    tasks: list[str] = field(default_factory=list)
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            # Images are normalised with ImageNet statistics for the backbone (see processor_ctvam).
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MEAN_STD,
+            # Rectified flow starts from U[-1, 1] noise, so actions live in [-1, 1].
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Backbone
+    vision_backbone: str | None = None
+    freeze_backbone: bool | None = None
+    image_size: int | None = None
+    backbone_hidden_size: int | None = None
+    backbone_num_layers: int | None = None
+    backbone_num_heads: int | None = None
+    backbone_intermediate_size: int | None = None
+    backbone_gated_mlp: bool | None = None
+    backbone_patch_size: int | None = None
+    backbone_num_registers: int | None = None
+    visual_layers: list[int] | None = None
+
+    # Fusion and decoder
+    dim_model: int | None = None
+    n_heads: int | None = None
+    dim_feedforward: int | None = None
+    n_fusion_blocks: int | None = None
+    attention: Literal["tars", "shared_softmax", "plain"] = "tars"
+    num_action_queries: int = 32
+    learnable_action_queries: bool = True
+    action_query_noise_std: float = 0.02
+    gate_init: float = 1.0
+    dropout: float = 0.0
+
+    # Rectified flow
+    tau_min: float = 0.001
+    tau_max: float = 0.999
+    num_inference_steps: int = 8
+    inference_autocast_bf16: bool = False
+
+    # Training preset
+    optimizer_lr: float = 1e-4
+    optimizer_lr_backbone: float = 1e-4
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.preset not in PRESETS:
+            raise ValueError(f"Unknown CT-VAM preset '{self.preset}'. Choose one of {sorted(PRESETS)}.")
+        for name, value in PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                setattr(self, name, list(value) if isinstance(value, list) else value)
+
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})."
+            )
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}.")
+        if self.dim_model % self.n_heads:
+            raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads}).")
+        if self.image_size % self.backbone_patch_size:
+            raise ValueError(
+                f"image_size ({self.image_size}) must be a multiple of backbone_patch_size "
+                f"({self.backbone_patch_size})."
+            )
+        bad_layers = [i for i in self.visual_layers if not 1 <= i <= self.backbone_num_layers]
+        if not self.visual_layers or bad_layers:
+            raise ValueError(
+                f"visual_layers must be a non-empty list of backbone layers in 1..{self.backbone_num_layers}, "
+                f"got {self.visual_layers}."
+            )
+        if self.num_action_queries < 1:
+            raise ValueError(f"num_action_queries must be >= 1, got {self.num_action_queries}.")
+        if not 0.0 <= self.tau_min < self.tau_max <= 1.0:
+            raise ValueError(f"Need 0 <= tau_min < tau_max <= 1, got {self.tau_min}, {self.tau_max}.")
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
+        if self.freeze_backbone and self.vision_backbone is None:
+            raise ValueError(
+                "freeze_backbone=True with a randomly initialised backbone (vision_backbone=None) would "
+                "train on fixed random features. Pass --policy.vision_backbone=<hub id or path> to load "
+                "pretrained DINOv3 weights, or leave freeze_backbone unset."
+            )
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"The task vocabulary has duplicates: {self.tasks}.")
+
+    @property
+    def backbone_frozen(self) -> bool:
+        return self.vision_backbone is not None if self.freeze_backbone is None else self.freeze_backbone
+
+    @property
+    def num_decoder_layers(self) -> int:
+        return len(self.visual_layers)
+
+    @property
+    def camera_keys(self) -> tuple[str, str]:
+        """(primary key, wrist key); the same key twice for a one-camera setup."""
+        keys = list(self.image_features)
+        if not keys:
+            raise ValueError("CT-VAM needs at least one camera among the input features; found none.")
+        for name, key in (("primary_image_key", self.primary_image_key), ("wrist_image_key", self.wrist_image_key)):
+            if key is not None and key not in keys:
+                raise ValueError(f"{name}='{key}' is not a camera of this policy. Cameras: {keys}.")
+        if len(keys) == 1:
+            return keys[0], keys[0]
+        if len(keys) > 2:
+            raise ValueError(
+                f"CT-VAM fuses exactly one primary and one wrist view, got {len(keys)} cameras: {keys}. "
+                "Drop the extra cameras from the dataset features (e.g. with --rename_map to a subset) "
+                "or train one policy per camera pair."
+            )
+        if LIBERO_PRIMARY_KEY in keys and LIBERO_WRIST_KEY in keys and not (self.primary_image_key or self.wrist_image_key):
+            return LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
+        wrist = self.wrist_image_key
+        if wrist is None and self.primary_image_key is not None:
+            wrist = next(k for k in keys if k != self.primary_image_key)
+        if wrist is None:
+            hinted = [k for k in keys if k.split(".")[-1].lower().endswith(WRIST_KEY_HINTS)]
+            if len(hinted) != 1:
+                raise ValueError(
+                    f"Cannot tell which of the cameras {keys} is the wrist view. "
+                    "Set --policy.wrist_image_key (and optionally --policy.primary_image_key)."
+                )
+            wrist = hinted[0]
+        primary = self.primary_image_key or next(k for k in keys if k != wrist)
+        if primary == wrist:
+            raise ValueError(f"primary_image_key and wrist_image_key are both '{primary}'.")
+        return primary, wrist
+
+    def validate_features(self) -> None:
+        self.camera_keys  # noqa: B018 - raises a clear error for a bad camera set-up
+        if self.robot_state_feature is None:
+            raise ValueError(f"CT-VAM needs the proprioceptive state '{OBS_STATE}' among the input features.")
+        if self.action_feature is None:
+            raise ValueError(f"CT-VAM needs '{ACTION}' among the output features.")
+        for key, ft in self.image_features.items():
+            if len(ft.shape) != 3 or ft.shape[0] != 3:
+                raise ValueError(f"Camera '{key}' must be an RGB image of shape (3, H, W), got {ft.shape}.")
+        for key, ft in self.input_features.items():
+            if ft.type is FeatureType.STATE and len(ft.shape) != 1:
+                raise ValueError(f"State '{key}' must be a vector, got shape {ft.shape}.")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        return list(range(1 - self.n_obs_steps, 1)) if self.n_obs_steps > 1 else None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

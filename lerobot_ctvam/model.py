@@ -1,0 +1,140 @@
+"""The CT-VAM network: dual-view ViT memories -> wrist-query fusion -> TARS decoder -> velocity head."""
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_ctvam.backbone import DINOv3Taps
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+from lerobot_ctvam.flow import (
+    Overlap,
+    euler_sample,
+    interpolate,
+    masked_mse,
+    sample_flow_time,
+    uniform_noise,
+    velocity_target,
+)
+from lerobot_ctvam.fusion import WristQueryFusion
+from lerobot_ctvam.tars import KV, TARSLayer
+
+
+@dataclass
+class Observation:
+    """Model inputs, already normalised. T = n_obs_steps."""
+
+    primary: Tensor  # (B, T, 3, S, S)
+    wrist: Tensor | None  # (B, T, 3, S, S); None for a one-camera setup (primary is then also the query)
+    state: Tensor  # (B, T, d_s)
+    task_id: Tensor  # (B,) long
+
+
+class FlowTimeEmbedding(nn.Module):
+    """e(tau): sinusoidal features of tau in [0, 1] followed by an MLP."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, tau: Tensor) -> Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
+        angles = 1000.0 * tau[:, None].float() * freqs[None]
+        return self.mlp(torch.cat([angles.sin(), angles.cos()], dim=-1).to(self.mlp[0].weight.dtype))
+
+
+class CTVAM(nn.Module):
+    def __init__(self, config: CTVAMConfig, state_dim: int, action_dim: int, load_pretrained_backbone: bool):
+        super().__init__()
+        d = config.dim_model
+        self.config = config
+        self.action_dim = action_dim
+        self.backbone = DINOv3Taps(config, load_pretrained=load_pretrained_backbone)
+        self.num_prefix_tokens = 1 + config.backbone_num_registers  # class + registers before the patches
+        self.visual_proj = nn.Linear(self.backbone.hidden_size, d)  # W_vis, shared by all tapped layers
+        self.fusion = WristQueryFusion(d, config.n_heads, config.dim_feedforward, config.n_fusion_blocks, config.dropout)
+        self.obs_step_embed = nn.Parameter(torch.zeros(config.n_obs_steps, d))
+        self.state_encoder = nn.Sequential(nn.Linear(state_dim, d), nn.GELU(), nn.Linear(d, d))  # phi_s
+        self.task_embed = nn.Embedding(len(config.tasks), d)  # r = y W_task for one-hot y
+        self.action_queries = nn.Parameter(
+            self._register_initialised_queries(config), requires_grad=config.learnable_action_queries
+        )
+        self.action_encoder = nn.Linear(action_dim, d)  # phi_a
+        self.action_pos_embed = nn.Parameter(torch.randn(config.chunk_size, d) * 0.02)  # E_act
+        self.time_embed = FlowTimeEmbedding(d)
+        self.layers = nn.ModuleList(
+            TARSLayer(d, config.n_heads, config.dim_feedforward, config.attention, config.gate_init, config.dropout)
+            for _ in range(config.num_decoder_layers)
+        )
+        self.head_norm = nn.LayerNorm(d)
+        self.head = nn.Linear(config.chunk_size * d, config.chunk_size * action_dim)  # W_out, b_out
+
+    @torch.no_grad()
+    def _register_initialised_queries(self, config: CTVAMConfig) -> Tensor:
+        """E_aq: W_vis-projected register tokens, duplicated to N_q with noise sigma_q (eq. action_query_expansion)."""
+        prototypes = self.visual_proj(self.backbone.global_tokens)  # (N0, d)
+        index = torch.arange(config.num_action_queries) % prototypes.shape[0]
+        return prototypes[index] + config.action_query_noise_std * torch.randn(len(index), prototypes.shape[1])
+
+    def encode(self, obs: Observation) -> list[dict[str, KV]]:
+        """Everything that does not depend on (A_tau, tau): per decoder layer, the K/V of aq, dense, task."""
+        b, t = obs.state.shape[:2]
+        two_views = obs.wrist is not None
+        images = torch.cat([obs.primary, obs.wrist], dim=1) if two_views else obs.primary
+        tokens = self.visual_proj(self.backbone(images.flatten(0, 1)))  # (B*V*T, L, 1+R+P, d)
+        n_layers, n_tok, d = tokens.shape[1:]
+        tokens = tokens.view(b, -1, t, n_layers, n_tok, d)
+        primary, wrist = (tokens[:, 0], tokens[:, 1]) if two_views else (tokens[:, 0], tokens[:, 0])
+        fused = self.fusion(wrist.flatten(0, 2), primary.flatten(0, 2)).view(b, t, n_layers, n_tok, d)
+        patches = fused[:, :, :, self.num_prefix_tokens :] + self.obs_step_embed[None, :, None, None]
+        dense_visual = patches.permute(0, 2, 1, 3, 4).flatten(2, 3)  # D_l: (B, L, T*P, d)
+        proprio = self.state_encoder(obs.state) + self.obs_step_embed  # S: (B, T, d)
+        task = self.task_embed(obs.task_id)[:, None]  # r: (B, 1, d)
+        queries = self.action_queries[None]  # (1, N_q, d), shared by the batch
+        return [
+            layer.attn.memory_kv(
+                {"aq": queries, "dense": torch.cat([dense_visual[:, i], proprio], dim=1), "task": task}
+            )
+            for i, layer in enumerate(self.layers)
+        ]
+
+    def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
+        """v_theta(A_tau, tau, C): (B, H, d_a), (B,) -> (B, H, d_a)."""
+        x = self.action_encoder(noised_actions) + self.action_pos_embed
+        time_emb = self.time_embed(tau)
+        for layer, memory_kv in zip(self.layers, memory, strict=True):
+            x = layer(x, memory_kv, time_emb)
+        v = self.head(self.head_norm(x).flatten(1))
+        return v.view(-1, self.config.chunk_size, self.action_dim)
+
+    def loss(self, obs: Observation, actions: Tensor, action_is_pad: Tensor | None, reduction: str = "mean") -> Tensor:
+        """Masked rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss)."""
+        noise = uniform_noise(actions.shape, device=actions.device, dtype=actions.dtype)
+        tau = sample_flow_time(actions.shape[0], self.config.tau_min, self.config.tau_max, device=actions.device)
+        pred = self.velocity(interpolate(noise, actions, tau), tau, self.encode(obs))
+        mask = torch.ones_like(actions, dtype=torch.bool)
+        if action_is_pad is not None:
+            mask = mask & ~action_is_pad[..., None]
+        return masked_mse(pred, velocity_target(noise, actions), mask, reduction)
+
+    def sample(self, obs: Observation, noise: Tensor | None = None, overlap: Overlap | None = None) -> Tensor:
+        """Euler sampling of a normalised chunk (B, H, d_a); the memory K/V is computed once for all steps."""
+        b = obs.state.shape[0]
+        if noise is None:
+            noise = uniform_noise((b, self.config.chunk_size, self.action_dim), device=obs.state.device)
+        memory = self.encode(obs)
+        return euler_sample(
+            lambda a, tau: self.velocity(a, tau, memory), noise, self.config.num_inference_steps, overlap
+        )
+
+    def gate_values(self) -> dict[str, float]:
+        """Mean learned gates over decoder layers (TARS mode only), for the training log."""
+        if self.config.attention != "tars":
+            return {}
+        return {
+            "gate_aq": torch.stack([l.attn.gate_aq.detach() for l in self.layers]).mean().item(),
+            "gate_dense": torch.stack([l.attn.gate_dense.detach() for l in self.layers]).mean().item(),
+        }

@@ -1,0 +1,207 @@
+"""CTVAMPolicy: LeRobot glue (batches, action queue, checkpoints) over the `CTVAM` network."""
+
+import contextlib
+from collections import deque
+from contextvars import ContextVar
+from typing import Any
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from safetensors.torch import load_file
+from torch import Tensor
+
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+from lerobot_ctvam.flow import Overlap
+from lerobot_ctvam.model import CTVAM, Observation
+from lerobot_ctvam.processor_ctvam import OBS_TASK_ID, task_vocabulary
+
+# Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3
+# weights named by `vision_backbone` are not fetched again (and need not be reachable offline).
+_LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("ctvam_loading_checkpoint", default=False)
+
+
+class CTVAMPolicy(PreTrainedPolicy):
+    config_class = CTVAMConfig
+    name = "ctvam"
+
+    def __init__(self, config: CTVAMConfig, dataset_meta: Any | None = None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        if not config.tasks and dataset_meta is not None:
+            config.tasks = task_vocabulary(dataset_meta)
+        if not config.tasks:
+            raise ValueError(
+                "CT-VAM needs its task vocabulary: train from a LeRobot dataset (its task strings are used) "
+                "or set --policy.tasks='[\"task a\", \"task b\"]'."
+            )
+        self.primary_key, wrist_key = config.camera_keys
+        self.wrist_key = None if wrist_key == self.primary_key else wrist_key
+        self.state_dim = config.robot_state_feature.shape[0]
+        self.action_dim = config.action_feature.shape[0]
+        self.model = CTVAM(config, self.state_dim, self.action_dim, load_pretrained_backbone=not _LOADING_CHECKPOINT.get())
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        token = _LOADING_CHECKPOINT.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        finally:
+            _LOADING_CHECKPOINT.reset(token)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """Load weights, refusing a checkpoint whose tensors do not match this architecture."""
+        state = load_file(model_file, device=str(map_location) if map_location else "cpu")
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        mismatched = [
+            f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
+            for k in set(state) & set(expected)
+            if state[k].shape != expected[k].shape
+        ]
+        if missing or unexpected or mismatched:
+            raise ValueError(
+                f"Incompatible CT-VAM checkpoint {model_file}: missing {missing[:5]}, unexpected "
+                f"{unexpected[:5]}, shape mismatches {sorted(mismatched)[:5]} (showing at most 5 each)."
+            )
+        model.load_state_dict(state, strict=True)
+        return model
+
+    def generate_model_card(self, *args, **kwargs):
+        """LeRobot's card, plus what a reader needs to run a plugin policy: the install line and the tasks."""
+        card = super().generate_model_card(*args, **kwargs)
+        tasks = "\n".join(f"{i}. `{t}`" for i, t in enumerate(self.config.tasks))
+        card.text += (
+            "\n## CT-VAM\n\n"
+            "CT-VAM is a LeRobot policy plugin: install it next to LeRobot before loading this checkpoint.\n\n"
+            "```bash\npip install lerobot_policy_ctvam\n```\n\n"
+            f"Preset `{self.config.preset}`, attention `{self.config.attention}`, chunk H={self.config.chunk_size}, "
+            f"{self.config.num_inference_steps} Euler steps, {self.config.num_action_queries} action queries.\n\n"
+            f"Task vocabulary (the one-hot condition; any other task string is refused):\n\n{tasks}\n"
+        )
+        return card
+
+    def get_optim_params(self) -> list[dict]:
+        backbone = [p for p in self.model.backbone.parameters() if p.requires_grad]
+        backbone_ids = {id(p) for p in backbone}
+        rest = [p for p in self.model.parameters() if p.requires_grad and id(p) not in backbone_ids]
+        groups = [{"params": rest}]
+        if backbone:
+            groups.append({"params": backbone, "lr": self.config.optimizer_lr_backbone})
+        return groups
+
+    def reset(self):
+        """Clear the action queue and the observation history (call at every episode start)."""
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._obs_history: dict[str, deque[Tensor]] = {
+            key: deque(maxlen=self.config.n_obs_steps) for key in self._history_keys
+        }
+
+    @property
+    def _history_keys(self) -> list[str]:
+        return [k for k in (self.primary_key, self.wrist_key, OBS_STATE) if k is not None]
+
+    # ----- batch checks -------------------------------------------------------------------------
+
+    def _check_inputs(self, batch: dict[str, Tensor], with_time: bool) -> None:
+        """Clear errors for a (preprocessed) batch. with_time: tensors carry a T = n_obs_steps axis."""
+        missing = [k for k in (*self._history_keys, OBS_TASK_ID) if k not in batch]
+        if missing:
+            hint = " Run the batch through the CT-VAM preprocessor first." if OBS_TASK_ID in missing else ""
+            raise KeyError(f"CT-VAM batch is missing {missing}; it has {sorted(batch)}.{hint}")
+        size = self.config.image_size
+        time = (self.config.n_obs_steps,) if with_time else ()
+        for key in (self.primary_key, self.wrist_key):
+            if key is None:
+                continue
+            img, expected = batch[key], (*time, 3, size, size)
+            if img.dim() != len(expected) + 1 or tuple(img.shape[1:]) != expected:
+                raise ValueError(
+                    f"Camera '{key}' has shape {tuple(img.shape)}; CT-VAM expects "
+                    f"(B, {', '.join(map(str, expected))}) after its preprocessor (which resizes to image_size)."
+                )
+            if not torch.isfinite(img).all():
+                raise ValueError(f"Camera '{key}' contains NaN or inf.")
+        state = batch[OBS_STATE]
+        if state.dim() != 2 + len(time) or tuple(state.shape[1:]) != (*time, self.state_dim):
+            raise ValueError(
+                f"'{OBS_STATE}' has shape {tuple(state.shape)}; expected (B, {', '.join(map(str, (*time, self.state_dim)))})."
+            )
+        if not torch.isfinite(state).all():
+            raise ValueError(f"'{OBS_STATE}' contains NaN or inf.")
+        task_id = batch[OBS_TASK_ID]
+        if ((task_id < 0) | (task_id >= len(self.config.tasks))).any():
+            raise ValueError(f"Task ids {task_id.tolist()} out of range for the {len(self.config.tasks)} known tasks.")
+
+    def _observation(self, batch: dict[str, Tensor]) -> Observation:
+        """Model inputs from a checked batch whose camera and state tensors carry the T axis."""
+        return Observation(
+            primary=batch[self.primary_key],
+            wrist=batch[self.wrist_key] if self.wrist_key else None,
+            state=batch[OBS_STATE],
+            task_id=batch[OBS_TASK_ID].long().view(-1),
+        )
+
+    # ----- training -----------------------------------------------------------------------------
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        with_time = self.config.n_obs_steps > 1
+        self._check_inputs(batch, with_time)
+        if not with_time:  # LeRobot drops the T axis when n_obs_steps == 1
+            batch = {**batch, **{k: batch[k][:, None] for k in self._history_keys}}
+        obs = self._observation(batch)
+        actions = batch[ACTION]
+        if actions.shape[1:] != (self.config.chunk_size, self.action_dim):
+            raise ValueError(
+                f"'{ACTION}' has shape {tuple(actions.shape)}; expected (B, {self.config.chunk_size}, {self.action_dim})."
+            )
+        loss = self.model.loss(obs, actions, batch.get("action_is_pad"), reduction=reduction)
+        info = {"loss": loss.detach().mean().item(), **self.model.gate_values()}
+        return loss, info
+
+    # ----- inference ----------------------------------------------------------------------------
+
+    def _remember(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Check the current frame, push it into the history, return a batch whose history keys carry T."""
+        self._check_inputs(batch, with_time=False)
+        stacked = dict(batch)
+        for key in self._history_keys:
+            history = self._obs_history[key]
+            history.append(batch[key])
+            while len(history) < history.maxlen:  # the first frame fills the history at episode start
+                history.appendleft(batch[key])
+            stacked[key] = torch.stack(list(history), dim=1)
+        return stacked
+
+    def _autocast(self):
+        if self.config.inference_autocast_bf16:
+            return torch.autocast(device_type=torch.device(self.config.device).type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, overlap: Overlap | None) -> Tensor:
+        with self._autocast():
+            return self.model.sample(self._observation(stacked), noise=noise, overlap=overlap).float()
+
+    @torch.no_grad()
+    def predict_action_chunk(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, overlap: Overlap | None = None, **kwargs
+    ) -> Tensor:
+        """(B, H, d_a) normalised chunk from the current observation (history kept across calls).
+
+        overlap: inpaint the chunk's first K_ov actions (FCI or hard inpainting, see `flow.Overlap`).
+        """
+        self.eval()
+        return self._sample(self._remember(batch), noise, overlap)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """One action (B, d_a) per call; a new chunk is sampled when the n_action_steps queue runs dry."""
+        self.eval()
+        stacked = self._remember(batch)
+        if not self._action_queue:
+            chunk = self._sample(stacked, noise, None)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()

@@ -1,0 +1,101 @@
+"""Shared fixtures: a tiny LeRobot dataset written with LeRobotDataset.create, and tiny CT-VAM configs."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+
+PRIMARY = "observation.images.front"
+WRIST = "observation.images.wrist"
+TASKS = ["reach the target", "push the block", "pick up the block"]
+IMAGE = 32
+STATE_DIM = 6
+ACTION_DIM = 4
+
+# A CT-VAM small enough for unit tests: 32 px images, 8 px patches, width 32.
+TINY = dict(
+    preset="small",
+    device="cpu",
+    image_size=IMAGE,
+    backbone_hidden_size=32,
+    backbone_num_layers=2,
+    backbone_num_heads=2,
+    backbone_intermediate_size=64,
+    visual_layers=[1, 2],
+    dim_model=32,
+    n_heads=4,
+    dim_feedforward=64,
+    num_action_queries=8,
+    chunk_size=8,
+    n_action_steps=8,
+)
+
+
+def tiny_config(cameras=(PRIMARY, WRIST), **overrides) -> CTVAMConfig:
+    features = {key: PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE)) for key in cameras}
+    features[OBS_STATE] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
+    kwargs = {**TINY, "tasks": list(TASKS), **overrides}
+    return CTVAMConfig(
+        input_features=features, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}, **kwargs
+    )
+
+
+def tiny_batch(config: CTVAMConfig, batch_size: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A preprocessed-looking training batch (images normalised, actions in [-1, 1], task ids)."""
+    g = torch.Generator().manual_seed(seed)
+    t = config.n_obs_steps
+    time = (t,) if t > 1 else ()
+    batch = {
+        key: torch.randn(batch_size, *time, 3, config.image_size, config.image_size, generator=g)
+        for key in config.image_features
+    }
+    batch[OBS_STATE] = torch.randn(batch_size, *time, STATE_DIM, generator=g)
+    batch[ACTION] = torch.rand(batch_size, config.chunk_size, ACTION_DIM, generator=g) * 2 - 1
+    batch["action_is_pad"] = torch.zeros(batch_size, config.chunk_size, dtype=torch.bool)
+    batch["observation.task_id"] = torch.arange(batch_size) % len(config.tasks)
+    return batch
+
+
+def write_dataset(root, repo_id="local/tiny", episodes=6, frames=12, image=48, seed=0) -> LeRobotDataset:
+    """Two cameras, state, action, three task strings; smooth random motion so the data is learnable."""
+    rng = np.random.default_rng(seed)
+    features = {
+        PRIMARY: {"dtype": "image", "shape": (image, image, 3), "names": ["height", "width", "channels"]},
+        WRIST: {"dtype": "image", "shape": (image, image, 3), "names": ["height", "width", "channels"]},
+        OBS_STATE: {"dtype": "float32", "shape": (STATE_DIM,), "names": [f"s{i}" for i in range(STATE_DIM)]},
+        ACTION: {"dtype": "float32", "shape": (ACTION_DIM,), "names": [f"a{i}" for i in range(ACTION_DIM)]},
+    }
+    ds = LeRobotDataset.create(repo_id, fps=25, features=features, root=root, use_videos=False)
+    for ep in range(episodes):
+        task = TASKS[ep % len(TASKS)]
+        state = rng.uniform(-1, 1, STATE_DIM).astype(np.float32)
+        for _ in range(frames):
+            action = np.tanh(state[:ACTION_DIM] + rng.normal(0, 0.1, ACTION_DIM)).astype(np.float32)
+            frame = {
+                PRIMARY: rng.integers(0, 255, (image, image, 3), dtype=np.uint8),
+                WRIST: rng.integers(0, 255, (image, image, 3), dtype=np.uint8),
+                OBS_STATE: state.copy(),
+                ACTION: action,
+                "task": task,
+            }
+            ds.add_frame(frame)
+            state[:ACTION_DIM] += 0.1 * action
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    write_dataset(root)
+    return root

@@ -1,0 +1,114 @@
+"""The CT-VAM network: query initialisation, cached sampling, gradients, presets."""
+
+import pytest
+import torch
+from transformers import DINOv3ViTModel
+
+from conftest import tiny_batch, tiny_config
+from lerobot_ctvam.backbone import dinov3_config_from
+from lerobot_ctvam.flow import euler_sample
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.param_count import count_parameters, libero_shaped_config
+
+
+def test_action_queries_start_as_projected_registers():
+    torch.manual_seed(0)
+    model = CTVAMPolicy(tiny_config(action_query_noise_std=0.0, num_action_queries=10)).model
+    registers = model.backbone.vit.embeddings.register_tokens[0]  # (4, d_b)
+    projected = model.visual_proj(registers)
+    assert model.action_queries.shape == (10, 32)
+    torch.testing.assert_close(model.action_queries.data, projected[torch.arange(10) % 4])
+
+
+def test_action_query_noise_has_the_configured_scale():
+    torch.manual_seed(0)
+    model = CTVAMPolicy(tiny_config(action_query_noise_std=0.05, num_action_queries=64)).model
+    projected = model.visual_proj(model.backbone.vit.embeddings.register_tokens[0])
+    residual = model.action_queries.data - projected[torch.arange(64) % 4]
+    assert abs(residual.std().item() - 0.05) < 0.01
+
+
+def test_cached_and_uncached_sampling_agree():
+    """Reusing the memory K/V over all Euler steps gives the chunk a full recomputation gives."""
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config(n_obs_steps=2)).eval()
+    batch = tiny_batch(policy.config, batch_size=2)
+    obs = policy._observation(batch)
+    noise = torch.rand(2, 8, 4) * 2 - 1
+    with torch.no_grad():
+        cached = policy.model.sample(obs, noise=noise)
+        uncached = euler_sample(
+            lambda a, tau: policy.model.velocity(a, tau, policy.model.encode(obs)), noise, policy.config.num_inference_steps
+        )
+    torch.testing.assert_close(cached, uncached)
+
+
+@pytest.mark.parametrize("attention", ["tars", "shared_softmax", "plain"])
+def test_gradients_reach_every_trainable_part(attention):
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config(attention=attention))
+    loss, _ = policy(tiny_batch(policy.config))
+    loss.backward()
+    no_grad = [n for n, p in policy.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    assert no_grad == []
+    assert any(n.startswith("model.backbone.") for n, p in policy.named_parameters() if p.requires_grad)
+
+
+def test_fixed_queries_are_not_trained():
+    policy = CTVAMPolicy(tiny_config(learnable_action_queries=False))
+    assert not policy.model.action_queries.requires_grad
+    loss, _ = policy(tiny_batch(policy.config))
+    loss.backward()
+    assert policy.model.action_queries.grad is None
+
+
+@pytest.fixture(scope="module")
+def pretrained_backbone_dir(tmp_path_factory):
+    """A DINOv3 checkpoint on disk, standing in for a hub id (loaded with the same from_pretrained)."""
+    path = tmp_path_factory.mktemp("dinov3")
+    torch.manual_seed(123)
+    DINOv3ViTModel(dinov3_config_from(tiny_config())).save_pretrained(path)
+    return path
+
+
+def test_pretrained_backbone_is_loaded_frozen_and_gets_no_gradient(pretrained_backbone_dir):
+    policy = CTVAMPolicy(tiny_config(vision_backbone=str(pretrained_backbone_dir)))
+    reference = DINOv3ViTModel.from_pretrained(pretrained_backbone_dir)
+    for (name, p), ref in zip(policy.model.backbone.vit.named_parameters(), reference.parameters(), strict=True):
+        assert torch.equal(p, ref), name
+        assert not p.requires_grad
+    policy.train()
+    assert not policy.model.backbone.vit.training
+    loss, _ = policy(tiny_batch(policy.config))
+    loss.backward()
+    assert all(p.grad is None for p in policy.model.backbone.parameters())
+    assert policy.model.visual_proj.weight.grad is not None
+    groups = policy.get_optim_params()
+    assert len(groups) == 1 and not any(p is q for p in groups[0]["params"] for q in policy.model.backbone.parameters())
+
+
+def test_freezing_a_random_backbone_is_refused():
+    with pytest.raises(ValueError, match="randomly initialised backbone"):
+        tiny_config(freeze_backbone=True)
+
+
+def test_training_reduces_the_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config())
+    batch = tiny_batch(policy.config, batch_size=4)
+    optim = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(40):
+        torch.manual_seed(len(losses) % 4)  # the same four (noise, tau) draws, so the loss can fall
+        loss, _ = policy(batch)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        losses.append(loss.item())
+    assert sum(losses[-4:]) < 0.6 * sum(losses[:4])
+
+
+def test_paper_preset_has_68m_parameters():
+    counts = count_parameters(CTVAMPolicy(libero_shaped_config("paper")))
+    assert abs(counts["total"] - 68e6) <= 0.05 * 68e6
+    assert abs(counts["backbone (DINOv3 ViT)"] - 28.7e6) < 0.1e6  # DINOv3 ViT-S+/16
