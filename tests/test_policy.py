@@ -229,3 +229,16 @@ def test_features_must_be_usable():
     with pytest.raises(ValueError, match="proprioceptive state"):
         CTVAMPolicy(CTVAMConfig(**TINY, tasks=TASKS, input_features=features,
                                 output_features={ACTION: PolicyFeature(FeatureType.ACTION, (4,))}))
+
+
+def test_bf16_autocast_sampling_is_close_to_fp32():
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config())
+    batch = tiny_batch(policy.config, batch_size=2)
+    noise = torch.rand(2, 8, 4) * 2 - 1
+    fp32 = policy.predict_action_chunk(batch, noise=noise)
+    policy.reset()
+    policy.config.inference_autocast_bf16 = True
+    bf16 = policy.predict_action_chunk(batch, noise=noise)
+    assert bf16.dtype == torch.float32 and torch.isfinite(bf16).all()
+    assert (bf16 - fp32).abs().max() < 0.1
