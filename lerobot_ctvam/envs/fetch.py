@@ -40,6 +40,10 @@ FPS = 25  # Fetch's control rate: 20 substeps of 2 ms per step.
 EPISODE_LENGTH = 50  # Fetch's default max_episode_steps.
 # Camera names in gymnasium-robotics' Fetch XML (robot.xml), keyed by our view names.
 CAMERAS = {"external": "external_camera_0", "gripper": "gripper_camera_rgb"}
+# Wrist view pose relative to the grip site (metres, world frame): 15 cm behind, 6 cm above, looking
+# at a point 6 cm ahead of and 3 cm below the fingertips. See _remount_gripper_camera.
+WRIST_EYE_OFFSET = np.array([-0.15, 0.0, 0.06])
+WRIST_LOOK_OFFSET = np.array([0.06, 0.0, -0.03])
 # The offscreen framebuffer is sized to the largest requested image; software EGL here fails to
 # allocate one between 8192 and 16384 px, so we refuse anything above this well-tested bound.
 MAX_IMAGE_SIZE = 2048
@@ -119,6 +123,7 @@ class FetchEnv(gym.Env):
             width=max(observation_width, visualization_width),
             height=max(observation_height, visualization_height),
         )
+        _remount_gripper_camera(self._sim)
         self._camera_renderer = mujoco.Renderer(self._sim.model, observation_height, observation_width)
         self._video_renderer = mujoco.Renderer(self._sim.model, visualization_height, visualization_width)
         self._steps = 0
@@ -181,6 +186,28 @@ class FetchEnv(gym.Env):
         state = np.concatenate([grip_pos, fingers, grip_vel, finger_vel]).astype(np.float32)
         pixels = {view: self._render(self._camera_renderer, camera) for view, camera in CAMERAS.items()}
         return {"pixels": pixels, "agent_pos": state}
+
+
+def _remount_gripper_camera(sim) -> None:
+    """Move ``gripper_camera_rgb`` behind and above the fingers, looking down at the fingertips.
+
+    As shipped, the camera sits 3.5 cm below the grip site, so it is inside the table whenever the
+    fingers are at block height. It stays on the same gripper body (so it moves with the hand); the
+    gripper's orientation is held fixed by Fetch, so offsets taken in the world frame stay valid.
+    """
+    camera = sim.model.camera(CAMERAS["gripper"]).id
+    body = sim.model.cam_bodyid[camera]
+    grip = sim.data.site("robot0:grip").xpos
+    eye = grip + WRIST_EYE_OFFSET
+    forward = grip + WRIST_LOOK_OFFSET - eye
+    forward /= np.linalg.norm(forward)
+    # MuJoCo cameras look along their -z axis with +y up in the image.
+    up = np.array([0.0, 0.0, 1.0]) - forward[2] * forward
+    up /= np.linalg.norm(up)
+    world_rot = np.stack([np.cross(up, -forward), up, -forward], axis=1)
+    body_rot = sim.data.xmat[body].reshape(3, 3)
+    sim.model.cam_pos[camera] = body_rot.T @ (eye - sim.data.xpos[body])
+    mujoco.mju_mat2Quat(sim.model.cam_quat[camera], (body_rot.T @ world_rot).flatten())
 
 
 def create_fetch_envs(
