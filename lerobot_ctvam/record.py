@@ -47,7 +47,6 @@ class RecordConfig:
             raise ValueError(f"ctvam-record records the Fetch suite only (--env.type=fetch), got {self.env.type!r}.")
         if self.tasks is None:
             self.tasks = self.env.task
-        parse_tasks(self.tasks)
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be at least 1, got {self.episodes_per_task}.")
         for task in parse_tasks(self.tasks):

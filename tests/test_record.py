@@ -63,8 +63,9 @@ def test_recorded_frames_match_the_live_env(recorded):
     """Replay episode 0 (push, first seed) in a live env: same state, same images up to video compression."""
     cfg, root = recorded
     dataset = LeRobotDataset(cfg.repo_id, root=root)
-    push = [i for i in range(dataset.meta.total_episodes) if dataset.meta.episodes[i]["tasks"] == [TASKS["push"].description]]
-    episode = dataset.meta.episodes[push[0]]
+    episodes = dataset.meta.episodes
+    push = [i for i in range(len(episodes)) if episodes[i]["tasks"] == [TASKS["push"].description]]
+    episode = episodes[push[0]]
     start, length = episode["dataset_from_index"], episode["length"]
     env = FetchEnv("push", **cfg.env.gym_kwargs)
     try:

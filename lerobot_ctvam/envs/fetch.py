@@ -82,7 +82,6 @@ class SimState:
     """Privileged simulator state for scripted experts (never shown to the policy)."""
 
     grip_pos: np.ndarray  # (3,) gripper site position, metres
-    finger_width: float  # sum of both finger joints, 0 (closed) .. 0.1 (open), metres
     object_pos: np.ndarray | None  # (3,) block/puck centre; None for reach
     goal: np.ndarray  # (3,) target position
 
@@ -163,13 +162,11 @@ class FetchEnv(gym.Env):
         return self._render(self._video_renderer, CAMERAS["external"])
 
     def sim_state(self) -> SimState:
-        grip_pos, object_pos, _, fingers, *_ = self._sim.generate_mujoco_observations()
-        has_object = self._sim.has_object
+        sim_obs = self._goal_obs  # Fetch's goal-env observation; its vector starts with the grip position
         return SimState(
-            grip_pos=grip_pos.copy(),
-            finger_width=float(fingers.sum()),
-            object_pos=self._goal_obs["achieved_goal"].copy() if has_object else None,
-            goal=self._goal_obs["desired_goal"].copy(),
+            grip_pos=sim_obs["observation"][:3].copy(),
+            object_pos=sim_obs["achieved_goal"].copy() if self._sim.has_object else None,
+            goal=sim_obs["desired_goal"].copy(),
         )
 
     def close(self):
