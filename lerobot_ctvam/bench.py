@@ -1,0 +1,243 @@
+"""`ctvam-bench`: inference latency, FLOPs and training throughput of CT-VAM against LeRobot's policies.
+
+    ctvam-bench latency            # per-chunk latency (median, p95), FLOPs, GFLOP/s vs the matmul peak
+    ctvam-bench train-throughput   # samples/s of forward + backward + AdamW step
+
+Every policy gets the same LIBERO-shaped inputs (two RGB cameras, 8-D state, 7-D action) and random
+initial weights (no pretrained weight can be downloaded here). Each table is printed and written into
+docs/benchmarks.md between markers, with the command and the machine it ran on.
+"""
+
+import argparse
+import platform
+import re
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.factory import get_policy_class, make_policy_config
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from torch.utils.flop_counter import FlopCounterMode
+from tqdm import tqdm
+
+from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
+from lerobot_ctvam.flow import euler_sample, uniform_noise
+from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
+STATE_DIM, ACTION_DIM, N_TASKS = 8, 7, 10
+
+
+def features(image: int) -> tuple[dict, dict]:
+    cams = {k: PolicyFeature(FeatureType.VISUAL, (3, image, image)) for k in (LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY)}
+    return {**cams, OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))}, {
+        ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))
+    }
+
+
+def random_clip_dirs(root: Path) -> tuple[str, str]:
+    """multi_task_dit loads CLIP with from_pretrained: save randomly initialised CLIP-B/16 models locally."""
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPVisionConfig, CLIPVisionModel
+
+    vision, text = root / "clip_vision", root / "clip_text"
+    CLIPVisionModel(CLIPVisionConfig(patch_size=16, image_size=224)).save_pretrained(vision)
+    CLIPTextModel(CLIPTextConfig()).save_pretrained(text)
+    return str(vision), str(text)
+
+
+def make_policy(name: str, image: int, tmp: Path):
+    """(policy, chunk length) for one benchmark row; every policy predicts an action chunk per call."""
+    inputs, outputs = features(image)
+    # one observation frame for every policy (diffusion and multi_task_dit default to two)
+    common = dict(device="cpu", input_features=inputs, output_features=outputs, n_obs_steps=1)
+    if name.startswith("ctvam"):
+        preset = "paper" if "paper" in name else "small"
+        cfg = make_policy_config(
+            "ctvam", preset=preset, image_size=image, tasks=[f"task {i}" for i in range(N_TASKS)],
+            inference_autocast_bf16="bf16" in name, **common,
+        )
+    elif name == "diffusion":  # DDIM with 8 sampling steps, as the paper compares
+        cfg = make_policy_config(
+            "diffusion", pretrained_backbone_weights=None, horizon=16, n_action_steps=8,
+            noise_scheduler_type="DDIM", num_inference_steps=8, **common,
+        )
+    elif name == "act":
+        cfg = make_policy_config("act", pretrained_backbone_weights=None, chunk_size=8, n_action_steps=8, **common)
+    elif name == "multi_task_dit":  # its flow-matching objective, 8 Euler steps
+        vision, text = random_clip_dirs(tmp)
+        cfg = make_policy_config(
+            "multi_task_dit", objective="flow_matching", num_integration_steps=8, horizon=16, n_action_steps=8,
+            vision_encoder_name=vision, text_encoder_name=text, image_crop_shape=None, **common,
+        )
+    else:
+        raise ValueError(f"Unknown benchmark policy '{name}'.")
+    policy = get_policy_class(cfg.type)(cfg)
+    return policy.eval()
+
+
+def make_batch(policy, image: int, batch_size: int, train: bool) -> dict[str, torch.Tensor]:
+    cfg = policy.config
+    # diffusion and multi_task_dit train on (B, T, ...) observations; ACT and CT-VAM (T=1) on (B, ...)
+    time_axis = (1,) if train and cfg.type in ("diffusion", "multi_task_dit") else ()
+    batch = {k: torch.rand(batch_size, *time_axis, 3, image, image) for k in (LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY)}
+    batch[OBS_STATE] = torch.randn(batch_size, *time_axis, STATE_DIM)
+    batch[OBS_TASK_ID] = torch.randint(0, N_TASKS, (batch_size,))
+    batch[OBS_LANGUAGE_TOKENS] = torch.randint(0, 49000, (batch_size, 77))
+    batch[OBS_LANGUAGE_ATTENTION_MASK] = torch.ones(batch_size, 77, dtype=torch.bool)
+    if train:
+        horizon = getattr(cfg, "chunk_size", None) or cfg.horizon
+        batch[ACTION] = torch.rand(batch_size, horizon, ACTION_DIM) * 2 - 1
+        batch["action_is_pad"] = torch.zeros(batch_size, horizon, dtype=torch.bool)
+    return batch
+
+
+def predict_fn(name: str, policy, batch) -> Callable[[], torch.Tensor]:
+    if name == "ctvam paper, K/V recomputed every step":  # the caching baseline: full network per Euler step
+        obs = policy._observation(policy._remember(batch))
+        noise = uniform_noise((1, policy.config.chunk_size, ACTION_DIM))
+        return lambda: euler_sample(
+            lambda a, tau: policy.model.velocity(a, tau, policy.model.encode(obs)), noise, policy.config.num_inference_steps
+        )
+
+    def predict():  # after reset, select_action computes a whole chunk: the per-chunk latency
+        policy.reset()
+        return policy.select_action(dict(batch))
+
+    return predict
+
+
+def timed(fn: Callable, repeats: int) -> list[float]:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def flops_of(fn: Callable) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
+    """GFLOP/s of an n x n matmul on this machine, measured now."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    best = min(timed(lambda: a @ b, repeats))
+    return 2 * n**3 / best / 1e9
+
+
+def p95(values: list[float]) -> float:
+    return statistics.quantiles(values, n=20)[-1] if len(values) > 1 else values[0]
+
+
+LATENCY_ROWS = [
+    ("ctvam paper", 224),
+    ("ctvam paper bf16", 224),
+    ("ctvam paper, K/V recomputed every step", 224),
+    ("ctvam small", 96),
+    ("ctvam small bf16", 96),
+    ("diffusion", 224),
+    ("act", 224),
+    ("multi_task_dit", 224),
+]
+
+
+def bench_latency(repeats: int) -> str:
+    peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    lines = [
+        f"Matmul peak measured in the same run (2048 x 2048): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s.",
+        "",
+        "| policy | images | params | chunk | median ms | p95 ms | GFLOP/chunk | GFLOP/s | % of peak |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
+        for name, image in tqdm(LATENCY_ROWS, desc="latency"):
+            base = name.split(",")[0].replace(" bf16", "")
+            policy = make_policy(base if not name.startswith("ctvam") else name, image, Path(tmp))
+            fn = predict_fn(name, policy, make_batch(policy, image, 1, train=False))
+            times = timed(fn, repeats)
+            gflop = flops_of(fn) / 1e9
+            med = statistics.median(times)
+            peak = peak16 if "bf16" in name else peak32
+            params = sum(p.numel() for p in policy.parameters()) / 1e6
+            horizon = getattr(policy.config, "chunk_size", None) or policy.config.horizon
+            lines.append(
+                f"| {name} | 2 x {image} px | {params:.1f}M | {horizon} | {med * 1e3:.1f} | {p95(times) * 1e3:.1f} "
+                f"| {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% |"
+            )
+    return "\n".join(lines)
+
+
+THROUGHPUT_ROWS = [("ctvam paper", 224), ("ctvam small", 96), ("diffusion", 224), ("act", 224), ("multi_task_dit", 224)]
+
+
+def bench_train_throughput(batch_size: int, repeats: int) -> str:
+    lines = [
+        f"Batch size {batch_size}; forward + backward + AdamW step, fp32.",
+        "",
+        "| policy | images | trainable params | s/step (median) | samples/s |",
+        "|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, image in tqdm(THROUGHPUT_ROWS, desc="train throughput"):
+            policy = make_policy(name, image, Path(tmp)).train()
+            params = [p for p in policy.parameters() if p.requires_grad]
+            optim = torch.optim.AdamW(params, lr=1e-4)
+            batch = make_batch(policy, image, batch_size, train=True)
+
+            def step():
+                loss, _ = policy.forward(dict(batch))
+                optim.zero_grad()
+                loss.backward()
+                optim.step()
+
+            med = statistics.median(timed(step, repeats))
+            lines.append(
+                f"| {name} | 2 x {image} px | {sum(p.numel() for p in params) / 1e6:.1f}M | {med:.2f} | {batch_size / med:.1f} |"
+            )
+    return "\n".join(lines)
+
+
+def machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+
+
+def write_section(name: str, command: str, table: str) -> None:
+    """Replace the section between `<!-- bench:name -->` markers in docs/benchmarks.md (created if absent)."""
+    block = f"<!-- bench:{name} -->\n```bash\n{command}\n```\n\nMachine: {machine()}.\n\n{table}\n<!-- /bench:{name} -->"
+    text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n"
+    pattern = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->", re.S)
+    text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
+    DOCS.write_text(text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="bench", required=True)
+    lat = sub.add_parser("latency", help="per-chunk inference latency and FLOPs")
+    lat.add_argument("--repeats", type=int, default=20)
+    thr = sub.add_parser("train-throughput", help="training samples/s")
+    thr.add_argument("--batch_size", type=int, default=8)
+    thr.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    if args.bench == "latency":
+        table = bench_latency(args.repeats)
+        command = f"ctvam-bench latency --repeats={args.repeats}"
+    else:
+        table = bench_train_throughput(args.batch_size, args.repeats)
+        command = f"ctvam-bench train-throughput --batch_size={args.batch_size} --repeats={args.repeats}"
+    print(table)
+    write_section(args.bench, command, table)
+    print(f"\nwritten to {DOCS}")
+
+
+if __name__ == "__main__":
+    main()
