@@ -1,0 +1,264 @@
+"""Asynchronous chunk execution: the next chunk is computed while the current one's last actions run.
+
+Schedule (chunk length H, overlap K, one action per control period dt, control steps n = 0, 1, ...):
+
+* The first chunk is computed synchronously from the first observation (cold start) and its H actions
+  form the plan: the actions still to execute, in order.
+* At the step n where the plan holds K actions, inference starts on a worker thread from observation n
+  with Y_ov = those K actions (normalised). They keep executing at steps n .. n+K-1.
+* The new chunk's index j is the action for step n + j (a chunk starts at its observation's step, as
+  in training). So when the old plan has run dry at step n + K, execution goes on at the new chunk's
+  index K: nothing skipped, nothing repeated, and every chunk after the first adds H - K actions.
+  With FCI (and hard inpainting) new[:K] == Y_ov exactly, so the stream is continuous across the switch;
+  without inpainting ("async") new[:K] is simply dropped.
+* If the new chunk is not ready when the plan runs dry, the control loop waits: that wait is the exposed
+  stall, max(0, L - K dt) per chunk when the steps take dt each.
+* "sync" is K = 0: the plan runs dry, then inference starts from the newest observation and its whole
+  latency is exposed (LeRobot's own action queue with n_action_steps = H).
+
+Everything inside is in the policy's normalised action space (Y_ov must be); the postprocessor, if given,
+unnormalises each action on its way out.
+"""
+
+import math
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import OBS_STATE
+from torch import Tensor
+
+from lerobot_ctvam.flow import Overlap, uniform_noise
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+
+Mode = Literal["sync", "async", "hard", "fci"]
+MODES: tuple[Mode, ...] = ("sync", "async", "hard", "fci")
+INPAINTING_MODES = {"hard", "fci"}  # need CT-VAM's `overlap` argument
+
+
+@dataclass
+class Chunk:
+    actions: Tensor  # (B, H, d_a) normalised, as the policy returned it (cut to H)
+    overlap: int  # K: how many leading actions stand for steps the previous plan still covered
+    start_step: int  # control step of the observation it was computed from
+    latency_s: float  # wall time of predict_action_chunk on the worker
+
+
+@dataclass
+class ExecutedStep:
+    action: Tensor  # (B, d_a) normalised
+    chunk_id: int  # index into `AsyncChunkQueue.chunks`
+    index: int  # position within that chunk
+    wait_s: float  # time this step waited for an inference result (exposed stall)
+
+
+class AsyncChunkQueue:
+    """One action per `select_action` call, with the next chunk computed in the background.
+
+    Args:
+        policy: a LeRobot chunking policy (`predict_action_chunk`). "hard" and "fci" need a CTVAMPolicy.
+        mode: "sync", "async" (no inpainting), "hard" (overlap clamped to Y_ov at every Euler step) or
+            "fci" (overlap kept on the flow path (1 - tau) eps_ov + tau Y_ov, equal to Y_ov at tau = 1).
+        overlap: K_ov, the number of actions left when the next inference starts (async modes).
+        control_period_s: dt; used by the adaptive overlap (the caller's control clock paces the steps).
+        chunk_size: H, actions used from each chunk (at most the policy's chunk); None: the policy's.
+        adaptive_overlap: K_ov = ceil(L / dt), L the largest of the last few measured latencies, clamped
+            to `overlap_bounds`; before the first measurement, `overlap`.
+        overlap_bounds: (min, max) of the adaptive K_ov; None: (1, H // 2). K_ov <= H // 2 keeps every
+            later chunk long enough to hold the next overlap.
+        postprocessor: the policy's postprocessor; None returns normalised actions.
+        seed: seeds the flow noise (chunk noise and eps_ov) for reproducible rollouts.
+    """
+
+    LATENCY_WINDOW = 5  # latencies the adaptive overlap looks back on
+
+    def __init__(
+        self,
+        policy: PreTrainedPolicy,
+        mode: Mode = "fci",
+        overlap: int = 4,
+        control_period_s: float = 0.04,
+        chunk_size: int | None = None,
+        adaptive_overlap: bool = False,
+        overlap_bounds: tuple[int, int] | None = None,
+        postprocessor=None,
+        seed: int | None = None,
+    ):
+        if mode not in MODES:
+            raise ValueError(f"Unknown mode {mode!r}; choose from {MODES}.")
+        if mode in INPAINTING_MODES and not isinstance(policy, CTVAMPolicy):
+            raise ValueError(f"Mode {mode!r} inpaints through CT-VAM's sampler; {type(policy).__name__} has none.")
+        policy_chunk = policy.config.chunk_size
+        self.chunk_size = policy_chunk if chunk_size is None else chunk_size
+        if not 1 <= self.chunk_size <= policy_chunk:
+            raise ValueError(f"chunk_size must be in [1, {policy_chunk}] (the policy's chunk), got {self.chunk_size}.")
+        self.overlap_bounds = overlap_bounds or (1, max(1, self.chunk_size // 2))
+        low, high = self.overlap_bounds
+        if not 1 <= low <= high < self.chunk_size:
+            raise ValueError(f"overlap_bounds must satisfy 1 <= min <= max < H={self.chunk_size}, got {self.overlap_bounds}.")
+        if mode != "sync" and not 1 <= overlap < self.chunk_size:
+            raise ValueError(f"overlap K_ov must be in [1, H-1] = [1, {self.chunk_size - 1}], got {overlap}.")
+        if control_period_s <= 0:
+            raise ValueError(f"control_period_s must be positive, got {control_period_s}.")
+        self.policy = policy
+        self.mode = mode
+        self.overlap = overlap
+        self.control_period_s = control_period_s
+        self.adaptive_overlap = adaptive_overlap
+        self.postprocessor = postprocessor
+        self.seed = seed
+        self._lock = threading.Lock()
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ctvam-inference")
+        self._closed = False
+        self.reset()
+
+    # ----- lifecycle ----------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Start a new episode: wait out an in-flight inference (its result is dropped), clear everything."""
+        with self._lock:
+            self._drop_pending()
+            self.policy.reset()
+            self._generator = torch.Generator()
+            if self.seed is not None:
+                self._generator.manual_seed(self.seed)
+            else:
+                self._generator.seed()
+            self._plan: deque[tuple[Tensor, int, int]] = deque()  # (action, chunk_id, index)
+            self._pending: tuple[Future, int, int] | None = None  # (future, K, start step)
+            self._step = 0
+            self.chunks: list[Chunk] = []  # completed inferences, in hand-over order
+            self.inference_starts: list[int] = []  # control step of every inference started, in flight included
+            self.executed: list[ExecutedStep] = []
+
+    def close(self) -> None:
+        """Stop the worker (after its current inference, if any). Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._drop_pending()
+            self._worker.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _drop_pending(self) -> None:
+        pending = getattr(self, "_pending", None)
+        self._pending = None
+        if pending is not None and not pending[0].cancel():
+            pending[0].exception()  # wait for it to finish; the result (or error) belongs to a dropped plan
+
+    # ----- control step -------------------------------------------------------------------------
+
+    def select_action(self, batch: dict[str, Tensor]) -> Tensor:
+        """The action (B, d_a) for this control step, given its (preprocessed) observation.
+
+        Blocks only when the plan is empty and the next chunk is still being computed (counted in
+        `executed[-1].wait_s`). An exception raised by the worker is re-raised here.
+        """
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("AsyncChunkQueue is closed.")
+            self._raise_worker_error()
+            wait_s = 0.0
+            if not self._plan:
+                if self._pending is None:  # cold start, or sync mode: infer from this observation now
+                    self._submit(batch, overlap=0)
+                wait_s = self._take_over()
+            if self.mode != "sync" and self._pending is None and len(self._plan) <= self.target_overlap():
+                self._submit(batch, overlap=len(self._plan))
+            action, chunk_id, index = self._plan.popleft()
+            self.executed.append(ExecutedStep(action, chunk_id, index, wait_s))
+            self._step += 1
+        return action if self.postprocessor is None else self.postprocessor(action)
+
+    def target_overlap(self) -> int:
+        """K_ov for the next inference: fixed, or ceil(L / dt) from the recent latencies."""
+        if not self.adaptive_overlap or not self.chunks:
+            return self.overlap
+        latency = max(c.latency_s for c in self.chunks[-self.LATENCY_WINDOW :])
+        low, high = self.overlap_bounds
+        return min(max(math.ceil(latency / self.control_period_s), low), high)
+
+    @property
+    def stall_s(self) -> float:
+        return sum(s.wait_s for s in self.executed)
+
+    # ----- worker -------------------------------------------------------------------------------
+
+    def _submit(self, batch: dict[str, Tensor], overlap: int) -> None:
+        y_ov = torch.stack([a for a, _, _ in list(self._plan)[:overlap]], dim=1) if overlap else None
+        future = self._worker.submit(self._infer, batch, y_ov)
+        self._pending = (future, overlap, self._step)
+        self.inference_starts.append(self._step)
+
+    def _infer(self, batch: dict[str, Tensor], y_ov: Tensor | None) -> tuple[Tensor, float]:
+        start = time.perf_counter()
+        if isinstance(self.policy, CTVAMPolicy):
+            device = self.policy.config.device
+            shape = (batch[OBS_STATE].shape[0], self.policy.config.chunk_size, self.policy.action_dim)
+            noise = uniform_noise(shape, generator=self._generator).to(device)
+            inpaint = None
+            if y_ov is not None and self.mode in INPAINTING_MODES:
+                eps_ov = uniform_noise(tuple(y_ov.shape), generator=self._generator).to(device)
+                inpaint = Overlap(actions=y_ov, noise=eps_ov, mode=self.mode)
+            chunk = self.policy.predict_action_chunk(batch, noise=noise, overlap=inpaint)
+        else:
+            with torch.no_grad():
+                chunk = self.policy.predict_action_chunk(batch)
+        return chunk[:, : self.chunk_size], time.perf_counter() - start
+
+    def _take_over(self) -> float:
+        """Wait for the pending chunk and append its actions from index K to the (empty) plan."""
+        future, overlap, start_step = self._pending
+        start = time.perf_counter()
+        try:
+            actions, latency = future.result()
+        finally:
+            self._pending = None
+        wait_s = time.perf_counter() - start
+        chunk_id = len(self.chunks)
+        self.chunks.append(Chunk(actions, overlap, start_step, latency))
+        for index in range(overlap, actions.shape[1]):
+            self._plan.append((actions[:, index], chunk_id, index))
+        return wait_s
+
+    def _raise_worker_error(self) -> None:
+        if self._pending is not None and self._pending[0].done() and self._pending[0].exception() is not None:
+            error = self._pending[0].exception()
+            self._pending = None
+            raise error
+
+
+class ControlClock:
+    """Paces a control loop at period dt, as a robot's controller would.
+
+    A step lasts dt plus whatever it waited for an action (the exposed stall, measured by the queue).
+    Time the loop itself spends beyond dt (simulation, rendering, processing) is sim overhead: it is
+    not stall and is summed in `overrun_s` instead, so the real-time-equivalent duration
+    T = N dt + S never contains it.
+    """
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.overrun_s = 0.0
+        self._step_start: float | None = None
+
+    def start_step(self) -> None:
+        self._step_start = time.perf_counter()
+
+    def end_step(self, wait_s: float) -> None:
+        busy = time.perf_counter() - self._step_start - wait_s
+        if busy < self.period_s:
+            time.sleep(self.period_s - busy)
+        else:
+            self.overrun_s += busy - self.period_s
