@@ -1,0 +1,210 @@
+"""AsyncChunkQueue on a real (tiny, untrained) CT-VAM: hand-over schedule, exact FCI overlap, stall, errors, shutdown."""
+
+import math
+import threading
+import time
+
+import pytest
+import torch
+
+from conftest import tiny_batch, tiny_config
+from lerobot_ctvam.async_queue import AsyncChunkQueue, ControlClock
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+
+H = 8
+
+
+class SlowPolicy(CTVAMPolicy):
+    """The real policy, with a known extra latency per chunk (and an optional failure on a given call)."""
+
+    delay_s = 0.0
+    fail_on_call: int | None = None
+
+    def predict_action_chunk(self, batch, **kwargs):
+        self.calls = getattr(self, "calls", 0) + 1
+        if self.calls == self.fail_on_call:
+            raise RuntimeError("inference failed on purpose")
+        time.sleep(self.delay_s)
+        return super().predict_action_chunk(batch, **kwargs)
+
+
+def make_policy(delay_s=0.0, fail_on_call=None) -> SlowPolicy:
+    torch.manual_seed(0)
+    policy = SlowPolicy(tiny_config())
+    policy.delay_s, policy.fail_on_call = delay_s, fail_on_call
+    return policy
+
+
+@pytest.fixture(scope="module")
+def observation():
+    batch = tiny_batch(tiny_config(), batch_size=2)
+    return {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+
+
+def run(queue: AsyncChunkQueue, observation, steps: int, clock: ControlClock | None = None) -> list[torch.Tensor]:
+    actions = []
+    for _ in range(steps):
+        if clock:
+            clock.start_step()
+        actions.append(queue.select_action(observation))
+        if clock:
+            clock.end_step(queue.executed[-1].wait_s)
+    return actions
+
+
+def expected_schedule(mode: str, k: int, steps: int) -> list[tuple[int, int]]:
+    """(chunk, index) of every executed step: chunk 0 from index 0, every later chunk from index K (0 in sync)."""
+    skip = 0 if mode == "sync" else k
+    schedule = [(0, i) for i in range(H)]
+    chunk = 1
+    while len(schedule) < steps:
+        schedule += [(chunk, i) for i in range(skip, H)]
+        chunk += 1
+    return schedule[:steps]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("mode,k", [("sync", 0), ("async", 4), ("async", 2), ("hard", 3), ("fci", 4), ("fci", 1)])
+def test_executed_stream_follows_the_schedule(mode, k, observation):
+    steps = 29
+    with AsyncChunkQueue(make_policy(), mode=mode, overlap=max(k, 1), seed=0) as queue:
+        actions = run(queue, observation, steps)
+        assert [(s.chunk_id, s.index) for s in queue.executed] == expected_schedule(mode, k, steps)
+        # What came out is exactly the chunk entry the schedule names, in order.
+        for action, step in zip(actions, queue.executed, strict=True):
+            assert torch.equal(action, queue.chunks[step.chunk_id].actions[:, step.index])
+        # Inference starts: step 0, then whenever K actions are left (sync: when none are).
+        new_per_chunk = H if mode == "sync" else H - k
+        assert queue.inference_starts == list(range(0, steps, new_per_chunk))
+        assert [c.start_step for c in queue.chunks] == queue.inference_starts[: len(queue.chunks)]
+        assert [c.overlap for c in queue.chunks[1:]] == [0 if mode == "sync" else k] * (len(queue.chunks) - 1)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("mode", ["fci", "hard"])
+def test_overlap_equals_the_remaining_actions_exactly(mode, observation):
+    k = 4
+    with AsyncChunkQueue(make_policy(), mode=mode, overlap=k, seed=0) as queue:
+        run(queue, observation, 40)
+        assert len(queue.chunks) >= 6
+        for chunk in queue.chunks[1:]:
+            # Y_ov: the K actions executed from the old plan while this chunk was being computed.
+            y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(k)], dim=1)
+            assert torch.equal(chunk.actions[:, :k], y_ov)  # bit-exact at tau = 1
+            assert not torch.equal(chunk.actions[:, k:], y_ov[:, :1].expand(-1, H - k, -1))
+
+
+@pytest.mark.timeout(60)
+def test_without_inpainting_the_overlap_is_free(observation):
+    with AsyncChunkQueue(make_policy(), mode="async", overlap=4, seed=0) as queue:
+        run(queue, observation, 16)
+        chunk = queue.chunks[1]
+        y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(4)], dim=1)
+        assert not torch.allclose(chunk.actions[:, :4], y_ov)
+
+
+@pytest.mark.timeout(60)
+def test_postprocessor_applies_on_the_way_out(observation):
+    with AsyncChunkQueue(make_policy(), mode="fci", overlap=4, seed=0, postprocessor=lambda a: 10 * a + 1) as queue:
+        out = run(queue, observation, 10)
+        for action, step in zip(out, queue.executed, strict=True):
+            assert torch.equal(action, 10 * step.action + 1)
+
+
+@pytest.mark.timeout(120)
+def test_stall_accounting_with_a_known_delay(observation):
+    """A policy slowed by D per chunk, dt = 50 ms, K = 4 (window 200 ms). Generous margins: shared CPUs."""
+    dt, k, steps = 0.05, 4, 24
+    n_chunks = math.ceil(steps / (H - k))  # async: calls started within the episode
+
+    # sync: every inference is exposed, S >= n * D.
+    delay = 0.3
+    with AsyncChunkQueue(make_policy(delay), mode="sync", control_period_s=dt, seed=0) as queue:
+        run(queue, observation, steps, ControlClock(dt))
+        assert len(queue.chunks) == steps // H
+        assert len(queue.chunks) * delay <= queue.stall_s <= len(queue.chunks) * (delay + 0.25)
+
+    # FCI, L = D + small < K dt: only the cold start is exposed.
+    delay = 0.08
+    with AsyncChunkQueue(make_policy(delay), mode="fci", overlap=k, control_period_s=dt, seed=0) as queue:
+        run(queue, observation, steps, ControlClock(dt))
+        cold = queue.executed[0].wait_s
+        assert cold >= delay
+        assert queue.stall_s - cold <= 0.1
+
+    # FCI, L = D + small > K dt: each later chunk exposes about D - K dt, as eq. app_stall_async says.
+    delay = 0.45
+    with AsyncChunkQueue(make_policy(delay), mode="fci", overlap=k, control_period_s=dt, seed=0) as queue:
+        run(queue, observation, steps, ControlClock(dt))
+        later = len(queue.chunks) - 1
+        assert len(queue.inference_starts) == n_chunks
+        exposed = queue.stall_s - queue.executed[0].wait_s
+        assert later * (delay - k * dt) <= exposed <= later * (delay - k * dt + 0.2)
+        predicted = sum(max(0.0, c.latency_s - k * dt) for c in queue.chunks[1:])
+        assert exposed == pytest.approx(predicted, abs=0.1 * later)
+
+
+@pytest.mark.timeout(60)
+def test_adaptive_overlap_follows_the_measured_latency(observation):
+    dt = 0.05
+    with AsyncChunkQueue(
+        make_policy(0.12), mode="fci", overlap=1, control_period_s=dt, adaptive_overlap=True, overlap_bounds=(1, 4), seed=0
+    ) as queue:
+        run(queue, observation, 20, ControlClock(dt))
+        for i, chunk in enumerate(queue.chunks[1:], start=1):
+            recent = max(c.latency_s for c in queue.chunks[max(0, i - 5) : i])
+            assert chunk.overlap == min(max(math.ceil(recent / dt), 1), 4)
+        assert all(c.overlap >= 3 for c in queue.chunks[1:])  # 120 ms of sleep alone needs K >= 3 at 50 ms
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("fail_on_call", [1, 2, 3])
+def test_worker_exception_reaches_the_caller(fail_on_call, observation):
+    with AsyncChunkQueue(make_policy(fail_on_call=fail_on_call), mode="fci", overlap=4, seed=0) as queue:
+        with pytest.raises(RuntimeError, match="on purpose"):
+            run(queue, observation, 30)
+        queue.reset()  # usable again after the error
+        queue.policy.fail_on_call = None
+        assert len(run(queue, observation, 10)) == 10
+
+
+@pytest.mark.timeout(30)
+def test_reset_and_close_never_deadlock(observation):
+    queue = AsyncChunkQueue(make_policy(0.4), mode="fci", overlap=4, seed=0)
+    run(queue, observation, 5)  # an inference is now in flight
+    assert len(queue.inference_starts) > len(queue.chunks)
+    queue.reset()
+    assert queue.executed == [] and queue.inference_starts == []
+    assert len(run(queue, observation, 3)) == 3  # a fresh episode starts with a cold start
+    assert queue.executed[0].wait_s >= 0.4
+
+    # close() while another thread is blocked waiting for a chunk.
+    errors = []
+
+    def control_loop():
+        try:
+            run(queue, observation, 20)
+        except RuntimeError as error:
+            errors.append(error)
+
+    thread = threading.Thread(target=control_loop)
+    thread.start()
+    time.sleep(0.1)
+    queue.close()
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+    assert errors and "closed" in str(errors[0])
+    queue.close()  # idempotent
+    queue.reset()  # harmless after close
+    with pytest.raises(RuntimeError, match="closed"):
+        queue.select_action(observation)
+
+
+def test_invalid_settings_are_refused():
+    policy = make_policy()
+    with pytest.raises(ValueError, match="mode"):
+        AsyncChunkQueue(policy, mode="rtc")
+    with pytest.raises(ValueError, match="overlap"):
+        AsyncChunkQueue(policy, mode="fci", overlap=H)
+    with pytest.raises(ValueError, match="chunk_size"):
+        AsyncChunkQueue(policy, chunk_size=H + 1)
