@@ -35,6 +35,15 @@ def make_policy(delay_s=0.0, fail_on_call=None) -> SlowPolicy:
     return policy
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Intra-op threads fight over busy shared cores (latency can jump from ms to s): timing tests use one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def observation():
     batch = tiny_batch(tiny_config(), batch_size=2)

@@ -67,7 +67,7 @@ def test_eval_async_cli_reports_every_mode(tmp_path):
             f"--overlap={k}",
             f"--output_dir={out}",
         ],
-        env={**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"},
+        env={**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"},
         capture_output=True,
         text=True,
         timeout=230,
