@@ -10,24 +10,17 @@ from pathlib import Path
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
-
-from conftest import PRIMARY, WRIST
-from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot.utils.constants import OBS_STATE
 
+from conftest import PRIMARY, TINY, WRIST
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+
 LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
+# conftest.TINY as CLI flags (device stays LeRobot's choice, which is the CPU here)
 TINY_FLAGS = [
-    "--policy.preset=small",
-    "--policy.image_size=32",
-    "--policy.backbone_hidden_size=32",
-    "--policy.backbone_num_layers=2",
-    "--policy.backbone_num_heads=2",
-    "--policy.backbone_intermediate_size=64",
-    "--policy.visual_layers=[1,2]",
-    "--policy.dim_model=32",
-    "--policy.n_heads=4",
-    "--policy.dim_feedforward=64",
-    "--policy.num_action_queries=8",
+    f"--policy.{k}=" + (f"[{','.join(map(str, v))}]" if isinstance(v, list) else str(v))
+    for k, v in TINY.items()
+    if k != "device"
 ]
 
 
@@ -60,6 +53,7 @@ def test_lerobot_train_checkpoint_resume_and_act(tiny_dataset, tmp_path):
     )
     assert "gate_aq:" in log and "gate_dense:" in log and "loss:" in log  # the log shows the gates
     ckpt = out / "checkpoints" / "000004" / "pretrained_model"
+    assert json.loads((ckpt / "config.json").read_text())["dim_model"] == TINY["dim_model"]
     assert {"config.json", "model.safetensors", "policy_preprocessor.json", "train_config.json"} <= {
         p.name for p in ckpt.iterdir()
     }
@@ -73,7 +67,7 @@ def test_lerobot_train_checkpoint_resume_and_act(tiny_dataset, tmp_path):
     assert json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())["step"] == 6
 
     policy = CTVAMPolicy.from_pretrained(out / "checkpoints" / "last" / "pretrained_model")
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt.parent.parent / "last" / "pretrained_model"))
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(out / "checkpoints" / "last" / "pretrained_model"))
     dataset = LeRobotDataset("local/tiny", root=tiny_dataset)
     items = [dataset[i] for i in (0, 20, 40)]
     batch = {k: torch.stack([it[k] for it in items]) for k in (PRIMARY, WRIST, OBS_STATE)}

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The main job on CPU, end to end: set up the venv, record Fetch expert demonstrations in MuJoCo,
+# train CT-VAM (small preset) with lerobot-train, evaluate it with async FCI in the sim, print the table.
+# All outputs go under one directory: $1 (default outputs/main_job); a previous run there is replaced.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT="$(realpath -m "${1:-outputs/main_job}")"
+TASKS=reach,push,pick_and_place
+STEPS="${CTVAM_STEPS:-3000}"          # about 18 minutes on two CPU cores
+EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task
+EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-20}"
+
+bash examples/setup_venv.sh
+BIN="${CTVAM_VENV:-$HOME/.venvs/ctvam}/bin"
+export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled
+rm -rf "$OUT/train" "$OUT/eval"
+mkdir -p "$OUT"
+start=$SECONDS
+
+echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS) -> $OUT/data"
+"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" \
+    --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true
+
+echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
+"$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
+    --policy.optimizer_lr=3e-4 --policy.optimizer_lr_backbone=3e-4 \
+    --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
+    --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$STEPS" \
+    --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" \
+    | { grep --line-buffered -oE "step:[0-9]+ .*loss:[0-9.]+ .*|End of training" || true; }
+
+echo "== [3/3] evaluating with async FCI in the sim ($EVAL_EPISODES episodes per task) -> $OUT/eval"
+"$BIN/ctvam-eval-async" --policy.path="$OUT/train/checkpoints/last/pretrained_model" \
+    --env.type=fetch --env.task="$TASKS" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=1 \
+    --modes='[fci]' --control_period_s=0.04 --overlap=4 --seed=1000 --output_dir="$OUT/eval"
+
+echo "== main job done in $(( (SECONDS - start) / 60 )) min $(( (SECONDS - start) % 60 )) s; outputs in $OUT"
