@@ -173,7 +173,7 @@ def summarize(episodes: list[EpisodeResult], control_period_s: float) -> dict:
         "T_s": float(duration.mean()),
         "stall_s": float(stall.mean()),
         "stall_after_first_s": float(np.mean([e.stall_s - e.cold_start_s for e in episodes])),
-        "effective_hz": float(np.mean(n_actions / duration)),
+        "effective_hz": float(n_actions.sum() / duration.sum()),  # pooled: all actions over all time
         "inference_calls": float(np.mean([e.inference_calls for e in episodes])),
         "latency_mean_s": stats(latencies, np.mean),
         "latency_p95_s": stats(latencies, lambda x: np.percentile(x, 95)),
@@ -258,6 +258,7 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
         for suite, task_id, env in tasks:
             name = f"{suite}_{task_id}" if len(envs[suite]) > 1 else suite
             traces = {}
+            shown = None  # batch whose first episode is plotted and filmed: the longest one of the first mode
             for mode in cfg.modes:
                 queue = AsyncChunkQueue(
                     policy,
@@ -270,19 +271,27 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
                     seed=cfg.seed,
                 )
                 episodes: list[EpisodeResult] = []
+                film = None  # (batch, its first episode's length, its frames)
                 with queue:
                     for batch_ix in range(n_batches):
                         start = cfg.seed + batch_ix * env.num_envs if cfg.seed is not None else None
                         seeds = list(range(start, start + env.num_envs)) if start is not None else None
-                        frames = [] if batch_ix == 0 else None
-                        episodes += rollout(env, queue, processors, cfg.control_period_s, seeds, frames)
-                        if frames:
-                            count = episodes[0].n_actions
-                            write_video(str(output_dir / "videos" / f"{name}_{mode}_episode_0.mp4"), frames[: count + 1], cfg.env.fps)
+                        frames = [] if shown is None or batch_ix == shown else None
+                        batch = rollout(env, queue, processors, cfg.control_period_s, seeds, frames)
+                        if frames is not None and (film is None or batch[0].n_actions > film[1]):
+                            film = (batch_ix, batch[0].n_actions, frames)
+                        episodes += batch
                         progress.update()
                         progress.set_postfix(task=name, mode=mode, success=f"{np.mean([e.success for e in episodes]):.0%}")
+                shown, n_actions, frames = film
+                episode = episodes[shown * env.num_envs]
+                write_video(
+                    str(output_dir / "videos" / f"{name}_{mode}_episode_{shown * env.num_envs}.mp4"),
+                    frames[: n_actions + 1],
+                    cfg.env.fps,
+                )
+                traces[mode] = episode.trace
                 episodes = episodes[: cfg.eval.n_episodes]
-                traces[mode] = episodes[0].trace
                 results.setdefault(name, {})[mode] = summarize(episodes, cfg.control_period_s)
                 per_episode.setdefault(name, {})[mode] = [
                     {k: v for k, v in asdict(e).items() if k != "trace"} for e in episodes
@@ -292,7 +301,8 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
                 plotted,
                 cfg.control_period_s,
                 output_dir / f"actions_{name}.png",
-                title=f"{name}: executed actions, episode 0 (dt = {cfg.control_period_s * 1000:.0f} ms, K_ov = {cfg.overlap})",
+                title=f"{name}, episode {shown * env.num_envs}: executed actions "
+                f"(dt = {cfg.control_period_s * 1000:.0f} ms, K_ov = {cfg.overlap})",
             )
     finally:
         progress.close()
