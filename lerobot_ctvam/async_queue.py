@@ -64,7 +64,8 @@ class AsyncChunkQueue:
         policy: a LeRobot chunking policy (`predict_action_chunk`). "hard" and "fci" need a CTVAMPolicy.
         mode: "sync", "async" (no inpainting), "hard" (overlap clamped to Y_ov at every Euler step) or
             "fci" (overlap kept on the flow path (1 - tau) eps_ov + tau Y_ov, equal to Y_ov at tau = 1).
-        overlap: K_ov, the number of actions left when the next inference starts (async modes).
+        overlap: K_ov, the number of actions left when the next inference starts (async modes). With
+            K_ov > H - K_ov a new plan is shorter than K_ov, and the next overlap is that whole plan.
         control_period_s: dt; used by the adaptive overlap (the caller's control clock paces the steps).
         chunk_size: H, actions used from each chunk (at most the policy's chunk); None: the policy's.
         adaptive_overlap: K_ov = ceil(L / dt), L the largest of the last few measured latencies, clamped
@@ -72,7 +73,7 @@ class AsyncChunkQueue:
         overlap_bounds: (min, max) of the adaptive K_ov; None: (1, H // 2). K_ov <= H // 2 keeps every
             later chunk long enough to hold the next overlap.
         postprocessor: the policy's postprocessor; None returns normalised actions.
-        seed: seeds the flow noise (chunk noise and eps_ov) for reproducible rollouts.
+        seed: seeds the flow noise (chunk noise and eps_ov) at every reset, for reproducible rollouts.
     """
 
     LATENCY_WINDOW = 5  # latencies the adaptive overlap looks back on
@@ -99,7 +100,7 @@ class AsyncChunkQueue:
             raise ValueError(f"chunk_size must be in [1, {policy_chunk}] (the policy's chunk), got {self.chunk_size}.")
         self.overlap_bounds = overlap_bounds or (1, max(1, self.chunk_size // 2))
         low, high = self.overlap_bounds
-        if not 1 <= low <= high < self.chunk_size:
+        if adaptive_overlap and not 1 <= low <= high < self.chunk_size:
             raise ValueError(f"overlap_bounds must satisfy 1 <= min <= max < H={self.chunk_size}, got {self.overlap_bounds}.")
         if mode != "sync" and not 1 <= overlap < self.chunk_size:
             raise ValueError(f"overlap K_ov must be in [1, H-1] = [1, {self.chunk_size - 1}], got {overlap}.")
