@@ -36,20 +36,21 @@ PRESETS: dict[str, dict] = {
         dim_feedforward=2048,
         n_fusion_blocks=3,
     ),
-    # A DINOv3-architecture ViT at 96 px with 8 px patches, trainable from scratch on two CPU cores.
+    # A 2-layer DINOv3-architecture ViT at 96 px with 12 px patches (an 8 x 8 grid) and a 2-layer decoder
+    # at d=96: trained from scratch on two CPU cores in the main job (examples/main_job.sh).
     "small": dict(
         image_size=96,
-        backbone_hidden_size=192,
-        backbone_num_layers=6,
+        backbone_hidden_size=96,
+        backbone_num_layers=2,
         backbone_num_heads=3,
-        backbone_intermediate_size=768,
+        backbone_intermediate_size=384,
         backbone_gated_mlp=False,
-        backbone_patch_size=8,
+        backbone_patch_size=12,
         backbone_num_registers=4,
-        visual_layers=[2, 4, 6],
-        dim_model=256,
+        visual_layers=[1, 2],
+        dim_model=96,
         n_heads=4,
-        dim_feedforward=1024,
+        dim_feedforward=384,
         n_fusion_blocks=1,
     ),
 }

@@ -30,6 +30,7 @@ TINY = dict(
     backbone_num_layers=2,
     backbone_num_heads=2,
     backbone_intermediate_size=64,
+    backbone_patch_size=8,
     visual_layers=[1, 2],
     dim_model=32,
     n_heads=4,
