@@ -21,7 +21,6 @@ from pathlib import Path
 from pprint import pformat
 
 import numpy as np
-import torch
 from lerobot.configs import parser
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.envs import close_envs, make_env, make_env_pre_post_processors, preprocess_observation
@@ -288,7 +287,7 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
                 write_video(
                     str(output_dir / "videos" / f"{name}_{mode}_episode_{shown * env.num_envs}.mp4"),
                     frames[: n_actions + 1],
-                    cfg.env.fps,
+                    env.unwrapped.metadata["render_fps"],
                 )
                 traces[mode] = episode.trace
                 episodes = episodes[: cfg.eval.n_episodes]
