@@ -70,6 +70,7 @@ class EpisodeResult:
     cold_start_s: float  # the first chunk's wait (part of S)
     overrun_s: float  # loop time beyond dt (sim, rendering): in neither term of T
     latencies_s: list[float]  # every inference that finished before the episode's last action
+    overlaps: list[int]  # K_ov of each of those chunks (0 for the cold start and in sync)
     inference_calls: int  # started before the episode's last action, in flight included
     switch_jumps: list[float]  # ||a_t - a_{t-1}|| where a_t is the first action of a new chunk
     inside_jumps: list[float]  # ||a_t - a_{t-1}|| within a chunk
@@ -144,6 +145,7 @@ def rollout(env, queue: AsyncChunkQueue, processors: tuple, control_period_s: fl
                 cold_start_s=float(waits[0]),
                 overrun_s=float(overruns[count - 1]),
                 latencies_s=[c.latency_s for c in queue.chunks if c.start_step < count],
+                overlaps=[c.overlap for c in queue.chunks if c.start_step < count],
                 inference_calls=sum(s < count for s in queue.inference_starts),
                 switch_jumps=jumps[switch].tolist(),
                 inside_jumps=jumps[~switch].tolist(),
