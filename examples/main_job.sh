@@ -12,7 +12,7 @@ EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-20}"
 
 bash examples/setup_venv.sh
 BIN="${CTVAM_VENV:-$HOME/.venvs/ctvam}/bin"
-export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled
+export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHONUNBUFFERED=1  # progress lines as they come
 rm -rf "$OUT/train" "$OUT/eval"
 mkdir -p "$OUT"
 start=$SECONDS

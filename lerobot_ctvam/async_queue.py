@@ -94,6 +94,12 @@ class AsyncChunkQueue:
             raise ValueError(f"Unknown mode {mode!r}; choose from {MODES}.")
         if mode in INPAINTING_MODES and not isinstance(policy, CTVAMPolicy):
             raise ValueError(f"Mode {mode!r} inpaints through CT-VAM's sampler; {type(policy).__name__} has none.")
+        if policy.config.n_obs_steps > 1:
+            # The worker sees only the observations inference starts from, so a history would skip frames.
+            raise ValueError(
+                f"AsyncChunkQueue runs policies with n_obs_steps=1; this one has {policy.config.n_obs_steps}. "
+                "Use synchronous select_action for observation histories."
+            )
         policy_chunk = policy.config.chunk_size
         self.chunk_size = policy_chunk if chunk_size is None else chunk_size
         if not 1 <= self.chunk_size <= policy_chunk:

@@ -217,3 +217,8 @@ def test_invalid_settings_are_refused():
         AsyncChunkQueue(policy, mode="fci", overlap=H)
     with pytest.raises(ValueError, match="chunk_size"):
         AsyncChunkQueue(policy, chunk_size=H + 1)
+
+
+def test_observation_histories_are_refused():
+    with pytest.raises(ValueError, match="n_obs_steps=1"):
+        AsyncChunkQueue(CTVAMPolicy(tiny_config(n_obs_steps=2)), mode="fci")
