@@ -33,6 +33,8 @@ class RecordConfig:
     # Comma-separated Fetch tasks to record; defaults to --env.task.
     tasks: str | None = None
     episodes_per_task: int = 50
+    # Per-task counts overriding episodes_per_task, e.g. --episodes='{reach: 200}' (reach episodes are short).
+    episodes: dict[str, int] = field(default_factory=dict)
     repo_id: str = "local/fetch_mt"
     # Dataset directory; defaults to $HF_LEROBOT_HOME/<repo_id>.
     root: Path | None = None
@@ -49,10 +51,18 @@ class RecordConfig:
             self.tasks = self.env.task
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be at least 1, got {self.episodes_per_task}.")
+        unknown = sorted(set(self.episodes) - set(parse_tasks(self.tasks)))
+        if unknown:
+            raise ValueError(f"--episodes names {unknown}, which are not among the recorded tasks {self.tasks}.")
+        if any(n < 1 for n in self.episodes.values()):
+            raise ValueError(f"Every per-task episode count must be at least 1, got {self.episodes}.")
         for task in parse_tasks(self.tasks):
             make_expert(task)  # fail now, not after recording the other tasks
         if _is_non_empty_dir(self.dataset_root) and not self.overwrite:
             raise ValueError(f"Output directory {self.dataset_root} is not empty; pass --overwrite=true to replace it.")
+
+    def episodes_for(self, task: str) -> int:
+        return self.episodes.get(task, self.episodes_per_task)
 
     @property
     def dataset_root(self) -> Path:
@@ -94,14 +104,15 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
         robot_type="fetch",
         use_videos=True,
     )
-    progress = tqdm(total=len(tasks) * cfg.episodes_per_task, desc="recording episodes", unit="ep")
+    progress = tqdm(total=sum(cfg.episodes_for(t) for t in tasks), desc="recording episodes", unit="ep")
     try:
         for task in tasks:
             env = FetchEnv(task, **env_cfg.gym_kwargs)
             kept = dropped = 0
+            wanted = cfg.episodes_for(task)
             try:
-                while kept < cfg.episodes_per_task:
-                    if kept + dropped >= cfg.max_attempts_per_episode * cfg.episodes_per_task:
+                while kept < wanted:
+                    if kept + dropped >= cfg.max_attempts_per_episode * wanted:
                         raise RuntimeError(
                             f"The {task} expert succeeded in only {kept} of {kept + dropped} episodes."
                         )

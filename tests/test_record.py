@@ -2,6 +2,7 @@
 
 import os
 import subprocess
+from collections import Counter
 import sys
 from pathlib import Path
 
@@ -108,10 +109,22 @@ def test_refuses_non_empty_directory_unless_overwrite(tmp_path):
         (["--tasks=slide"], "No scripted expert"),
         (["--env.observation_height=0"], "observation height=0"),
         (["--episodes_per_task=0"], "episodes_per_task"),
+        (["--tasks=reach", "--episodes={push: 3}"], "not among the recorded tasks"),
+        (["--tasks=reach", "--episodes={reach: 0}"], "at least 1"),
     ],
 )
 def test_bad_arguments_raise_value_error(tmp_path, args, message):
     assert message in str(config_error(tmp_path / "out", *args))
+
+
+def test_per_task_episode_counts(tmp_path):
+    root = tmp_path / "counts"
+    record(make_config(root, "--tasks=reach,push", "--episodes_per_task=1", "--episodes={reach: 3}"))
+    dataset = LeRobotDataset("local/fetch_mt", root=root)
+    names = dataset.meta.tasks.sort_values("task_index").index.tolist()
+    task_of_episode = dict(zip(episode_arrays(dataset, "episode_index"), episode_arrays(dataset, "task_index")))
+    counts = Counter(names[t] for t in task_of_episode.values())
+    assert counts == {TASKS["reach"].description: 3, TASKS["push"].description: 1}
 
 
 def test_cli_prints_a_clear_error(tmp_path):
