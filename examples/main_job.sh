@@ -6,8 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-4000}"          # about 18 minutes on two CPU cores
-EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task
+STEPS="${CTVAM_STEPS:-3500}"          # about 17 minutes on two CPU cores
+EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task (reach: 4x, its episodes are short)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-20}"
 
 bash examples/setup_venv.sh
@@ -17,8 +17,8 @@ rm -rf "$OUT/train" "$OUT/eval"
 mkdir -p "$OUT"
 start=$SECONDS
 
-echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS) -> $OUT/data"
-"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" \
+echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((4 * EPISODES))) -> $OUT/data"
+"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((4 * EPISODES))}" \
     --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true
 
 echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
