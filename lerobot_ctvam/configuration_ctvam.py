@@ -92,7 +92,8 @@ class CTVAMConfig(PreTrainedConfig):
         gate_init: initial value of the learned gates gamma_aq and gamma_dense.
         tau_min / tau_max: clip range of the Beta(2, 2) flow time during training.
         num_inference_steps: N_FE Euler steps from noise (tau=0) to data (tau=1).
-        inference_autocast_bf16: run sampling under bf16 autocast (worth it on CPUs with AVX-512 bf16).
+        inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
+            AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
     """
 
     preset: Literal["paper", "small"] = "paper"
