@@ -122,7 +122,7 @@ def test_per_task_episode_counts(tmp_path):
     record(make_config(root, "--tasks=reach,push", "--episodes_per_task=1", "--episodes={reach: 3}"))
     dataset = LeRobotDataset("local/fetch_mt", root=root)
     names = dataset.meta.tasks.sort_values("task_index").index.tolist()
-    task_of_episode = dict(zip(episode_arrays(dataset, "episode_index"), episode_arrays(dataset, "task_index")))
+    task_of_episode = dict(zip(episode_arrays(dataset, "episode_index"), episode_arrays(dataset, "task_index"), strict=True))
     counts = Counter(names[t] for t in task_of_episode.values())
     assert counts == {TASKS["reach"].description: 3, TASKS["push"].description: 1}
 
