@@ -195,6 +195,11 @@ class CTVAMConfig(PreTrainedConfig):
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"The task vocabulary has duplicates: {self.tasks}.")
 
+    def take_tasks_from(self, dataset_meta) -> None:
+        """Adopt the dataset's task strings, in task_index order, when no vocabulary is set yet."""
+        if not self.tasks and dataset_meta is not None:
+            self.tasks = [str(t) for t in dataset_meta.tasks.sort_values("task_index").index]
+
     @property
     def backbone_frozen(self) -> bool:
         return self.vision_backbone is not None if self.freeze_backbone is None else self.freeze_backbone

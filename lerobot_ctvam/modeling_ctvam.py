@@ -14,7 +14,7 @@ from torch import Tensor
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.flow import Overlap
 from lerobot_ctvam.model import CTVAM, Observation
-from lerobot_ctvam.processor_ctvam import OBS_TASK_ID, task_vocabulary
+from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
 
 # Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3
 # weights named by `vision_backbone` are not fetched again (and need not be reachable offline).
@@ -28,8 +28,7 @@ class CTVAMPolicy(PreTrainedPolicy):
     def __init__(self, config: CTVAMConfig, dataset_meta: Any | None = None, **kwargs):
         super().__init__(config)
         config.validate_features()
-        if not config.tasks and dataset_meta is not None:
-            config.tasks = task_vocabulary(dataset_meta)
+        config.take_tasks_from(dataset_meta)
         if not config.tasks:
             raise ValueError(
                 "CT-VAM needs its task vocabulary: train from a LeRobot dataset (its task strings are used) "

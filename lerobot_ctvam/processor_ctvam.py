@@ -76,8 +76,7 @@ def make_ctvam_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     """rename -> batch -> task id -> device -> resize -> normalise;  unnormalise -> cpu."""
-    if not config.tasks and dataset_meta is not None:
-        config.tasks = task_vocabulary(dataset_meta)
+    config.take_tasks_from(dataset_meta)
     steps = make_default_policy_processor_steps(
         config, with_imagenet_camera_stats(config, dataset_stats), normalizer_device=config.device
     )
@@ -90,8 +89,3 @@ def make_ctvam_pre_post_processors(
         steps.normalize,
     ]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])
-
-
-def task_vocabulary(dataset_meta: Any) -> list[str]:
-    """The dataset's task strings in task_index order."""
-    return [str(t) for t in dataset_meta.tasks.sort_values("task_index").index]
