@@ -21,6 +21,9 @@ def dinov3_config_from(config: CTVAMConfig) -> DINOv3ViTConfig:
         patch_size=config.backbone_patch_size,
         num_register_tokens=config.backbone_num_registers,
         image_size=config.image_size,
+        # DINOv3's self-supervised recipe rescales the RoPE coordinates at random in training; a policy
+        # that must locate things from one fixed camera learns faster without that jitter.
+        pos_embed_rescale=None,
     )
 
 

@@ -2,14 +2,18 @@
 
     ctvam-bench latency            # per-chunk latency (median, p95), FLOPs, GFLOP/s vs the matmul peak
     ctvam-bench train-throughput   # samples/s of forward + backward + AdamW step
+    ctvam-bench success --dataset.root=DIR    # Fetch success at an equal budget: CT-VAM, diffusion, ACT
+    ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
 
-Every policy gets the same LIBERO-shaped inputs (two RGB cameras, 8-D state, 7-D action) and random
-initial weights (no pretrained weight can be downloaded here). Each table is printed and written into
-docs/benchmarks.md between markers, with the command and the machine it ran on.
+Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
+7-D action); success and ablations train on a recorded Fetch dataset (see bench_budget.py). All use
+random initial weights (no pretrained weight can be downloaded here). Each table is printed and
+written into docs/benchmarks.md between markers, with the command and the machine it ran on.
 """
 
 import argparse
 import platform
+import sys
 import re
 import statistics
 import tempfile
@@ -24,6 +28,7 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
+from lerobot_ctvam import bench_budget
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.flow import euler_sample, uniform_noise
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
@@ -219,6 +224,35 @@ def write_section(name: str, command: str, table: str) -> None:
     DOCS.write_text(text)
 
 
+def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str) -> str:
+    budget = bench_budget.Budget(
+        dataset_repo_id=args.dataset_repo_id, dataset_root=Path(args.dataset_root).resolve(), steps=args.steps,
+        batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seed=args.seed,
+        eval_seed=args.eval_seed,
+    )
+    chosen = {name: entries[name] for name in args.only} if args.only else entries
+    bin_dir = Path(sys.executable).parent  # lerobot-train and lerobot-eval of this environment
+    progress = lambda items: tqdm(list(items), desc=args.bench, unit="run")  # noqa: E731
+    rows = bench_budget.run_entries(chosen, budget, Path(args.output_dir) / args.bench, bin_dir, progress)
+    plot = bench_budget.IMG_DIR / f"{args.bench}.png"
+    bench_budget.plot_success(rows, budget, plot, title)
+    return bench_budget.table(rows, budget) + f"\n\n![{title}](img/{plot.name})"
+
+
+def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
+    p = sub.add_parser(name, help=help)
+    p.add_argument("--dataset.repo_id", dest="dataset_repo_id", default="local/fetch_mt")
+    p.add_argument("--dataset.root", dest="dataset_root", required=True, help="a dataset written by ctvam-record")
+    p.add_argument("--tasks", default="reach,push,pick_and_place", help="Fetch tasks to evaluate")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--batch_size", type=int, default=16)
+    p.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
+    p.add_argument("--seed", type=int, default=1000, help="training seed")
+    p.add_argument("--eval_seed", type=int, default=100000, help="first evaluation seed (beyond the recorded ones)")
+    p.add_argument("--output_dir", default="outputs/bench", help="runs go to OUTPUT_DIR/%s/<entry>" % name)
+    p.add_argument("--only", nargs="*", choices=sorted(entries), help="run a subset of the entries")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="bench", required=True)
@@ -227,13 +261,18 @@ def main() -> None:
     thr = sub.add_parser("train-throughput", help="training samples/s")
     thr.add_argument("--batch_size", type=int, default=8)
     thr.add_argument("--repeats", type=int, default=5)
+    add_budget_args(sub, "success", bench_budget.POLICIES, "Fetch success of CT-VAM, diffusion, ACT at one budget")
+    add_budget_args(sub, "ablations", bench_budget.ABLATIONS, "CT-VAM ablations at one budget")
     args = parser.parse_args()
     if args.bench == "latency":
         table = bench_latency(args.repeats)
-        command = f"ctvam-bench latency --repeats={args.repeats}"
-    else:
+    elif args.bench == "train-throughput":
         table = bench_train_throughput(args.batch_size, args.repeats)
-        command = f"ctvam-bench train-throughput --batch_size={args.batch_size} --repeats={args.repeats}"
+    elif args.bench == "success":
+        table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget")
+    else:
+        table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget")
+    command = "ctvam-bench " + " ".join(sys.argv[1:])
     print(table)
     write_section(args.bench, command, table)
     print(f"\nwritten to {DOCS}")

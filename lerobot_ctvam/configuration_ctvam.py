@@ -11,6 +11,7 @@ from typing import Literal
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 # LIBERO's camera keys (lerobot/envs/libero.py): agentview is the primary view, the wrist camera is image2.
@@ -152,6 +153,8 @@ class CTVAMConfig(PreTrainedConfig):
     optimizer_lr_backbone: float = 1e-4
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
+    # Linear warm-up, then cosine annealing to zero over the rest of --steps.
+    scheduler_warmup_steps: int = 500
 
     def __post_init__(self):
         super().__post_init__()
@@ -167,6 +170,8 @@ class CTVAMConfig(PreTrainedConfig):
             )
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}.")
+        if self.dim_model % 2:
+            raise ValueError(f"dim_model ({self.dim_model}) must be even (half of it codes each image axis).")
         if self.dim_model % self.n_heads:
             raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads}).")
         if self.image_size % self.backbone_patch_size:
@@ -192,6 +197,8 @@ class CTVAMConfig(PreTrainedConfig):
                 "train on fixed random features. Pass --policy.vision_backbone=<hub id or path> to load "
                 "pretrained DINOv3 weights, or leave freeze_backbone unset."
             )
+        if self.scheduler_warmup_steps < 0:
+            raise ValueError(f"scheduler_warmup_steps must be >= 0, got {self.scheduler_warmup_steps}.")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"The task vocabulary has duplicates: {self.tasks}.")
 
@@ -263,8 +270,8 @@ class CTVAMConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     @property
     def observation_delta_indices(self) -> list[int] | None:

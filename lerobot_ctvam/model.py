@@ -4,6 +4,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+from lerobot.policies.act.modeling_act import ACTSinusoidalPositionEmbedding2d
 from torch import Tensor, nn
 
 from lerobot_ctvam.backbone import DINOv3Taps
@@ -55,6 +56,11 @@ class CTVAM(nn.Module):
         self.backbone = DINOv3Taps(config, load_pretrained=load_pretrained_backbone)
         self.num_prefix_tokens = 1 + config.backbone_num_registers  # class + registers before the patches
         self.visual_proj = nn.Linear(self.backbone.hidden_size, d)  # W_vis, shared by all tapped layers
+        # DINOv3's RoPE acts only inside the ViT's attention, so its output tokens do not say where their
+        # patch is; the fusion and the decoder get the patch's place in the image as a fixed 2-D sine code.
+        grid = config.image_size // config.backbone_patch_size
+        pos = ACTSinusoidalPositionEmbedding2d(d // 2)(torch.zeros(1, d, grid, grid))  # (1, d, g, g)
+        self.register_buffer("patch_pos_embed", pos.flatten(2).transpose(1, 2)[0], persistent=False)  # (P, d)
         self.fusion = WristQueryFusion(d, config.n_heads, config.dim_feedforward, config.n_fusion_blocks, config.dropout)
         self.obs_step_embed = nn.Parameter(torch.zeros(config.n_obs_steps, d))
         self.state_encoder = nn.Sequential(nn.Linear(state_dim, d), nn.GELU(), nn.Linear(d, d))  # phi_s
@@ -85,6 +91,8 @@ class CTVAM(nn.Module):
         two_views = obs.wrist is not None
         images = torch.cat([obs.primary, obs.wrist], dim=1) if two_views else obs.primary
         tokens = self.visual_proj(self.backbone(images.flatten(0, 1)))  # (B*V*T, L, 1+R+P, d)
+        prefix, patch_tokens = tokens.split([self.num_prefix_tokens, tokens.shape[-2] - self.num_prefix_tokens], dim=-2)
+        tokens = torch.cat([prefix, patch_tokens + self.patch_pos_embed], dim=-2)
         n_layers, n_tok, d = tokens.shape[1:]
         tokens = tokens.view(b, -1, t, n_layers, n_tok, d)
         primary, wrist = (tokens[:, 0], tokens[:, 1]) if two_views else (tokens[:, 0], tokens[:, 0])

@@ -28,6 +28,20 @@ def test_action_query_noise_has_the_configured_scale():
     assert abs(residual.std().item() - 0.05) < 0.01
 
 
+def test_visual_memory_tells_patches_apart_by_position():
+    """In a uniform image every ViT token is the same; the memory must still know where each patch is."""
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config()).eval()
+    batch = tiny_batch(policy.config, batch_size=1)
+    for key in policy.config.image_features:
+        batch[key] = torch.zeros_like(batch[key])
+    with torch.no_grad():
+        memory = policy.model.encode(policy._observation(policy._remember(batch)))
+    n_patches = (policy.config.image_size // policy.config.backbone_patch_size) ** 2
+    keys = memory[0]["dense"][0][0].transpose(0, 1).flatten(1)[:n_patches]  # (P, heads * head_dim)
+    assert torch.cdist(keys, keys).add(torch.eye(n_patches) * 1e3).min() > 1e-3
+
+
 def test_cached_and_uncached_sampling_agree():
     """Reusing the memory K/V over all Euler steps gives the chunk a full recomputation gives."""
     torch.manual_seed(0)

@@ -1,0 +1,157 @@
+"""Success on the Fetch suite at an equal training budget: ``ctvam-bench success`` and ``ctvam-bench ablations``.
+
+Every entry is trained by ``lerobot-train`` on the same dataset with the same steps, batch size and
+seed, then evaluated by ``lerobot-eval`` on the same fixed seeds. Each run lives in its own directory
+under ``--output_dir`` and is reused when its ``eval_info.json`` is already there, so an interrupted
+benchmark resumes where it stopped.
+"""
+
+import json
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+IMG_DIR = Path(__file__).resolve().parent.parent / "docs" / "img"
+# No pretrained weights can be downloaded here: every vision encoder starts from random weights.
+RANDOM_RESNET = ["--policy.pretrained_backbone_weights=null"]
+
+
+@dataclass(frozen=True)
+class Entry:
+    label: str
+    policy_args: list[str]
+
+
+# LeRobot's policies with their own optimiser presets, random backbones, and CT-VAM's chunk where the
+# default would not fit a 50-step Fetch episode (ACT: 100 actions open loop). Diffusion samples with DDIM
+# in 8 steps (as the paper compares). CT-VAM is the small preset with the main job's learning rate.
+POLICIES = {
+    "ctvam": Entry(
+        "CT-VAM (small)",
+        ["--policy.type=ctvam", "--policy.preset=small", "--policy.optimizer_lr=1e-3", "--policy.optimizer_lr_backbone=1e-3"],
+    ),
+    "diffusion": Entry(
+        "Diffusion",
+        ["--policy.type=diffusion", *RANDOM_RESNET, "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=8"],
+    ),
+    "act": Entry("ACT", ["--policy.type=act", *RANDOM_RESNET, "--policy.chunk_size=8", "--policy.n_action_steps=8"]),
+}
+
+_CTVAM = POLICIES["ctvam"].policy_args
+# The paper's ablations, each one switch away from the default CT-VAM (TARS, N_q = 32, learnable queries).
+ABLATIONS = {
+    "tars": Entry("TARS, N_q=32 (default)", _CTVAM),
+    "shared_softmax": Entry("shared softmax", [*_CTVAM, "--policy.attention=shared_softmax"]),
+    "nq4": Entry("N_q=4", [*_CTVAM, "--policy.num_action_queries=4"]),
+    "nq64": Entry("N_q=64", [*_CTVAM, "--policy.num_action_queries=64"]),
+    "fixed_queries": Entry("fixed queries", [*_CTVAM, "--policy.learnable_action_queries=false"]),
+    "plain": Entry("no TARS (plain flow matching)", [*_CTVAM, "--policy.attention=plain"]),
+}
+
+
+@dataclass(frozen=True)
+class Budget:
+    dataset_repo_id: str
+    dataset_root: Path
+    steps: int
+    batch_size: int
+    tasks: str
+    n_episodes: int
+    seed: int
+    eval_seed: int
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    with log.open("w") as f:
+        result = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
+    if result.returncode:
+        raise RuntimeError(f"{cmd[0]} failed (exit {result.returncode}); see {log}")
+
+
+def train_and_eval(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> dict:
+    """Train one entry, evaluate it, return its row: label, per-task success %, train minutes."""
+    run_dir = out / name
+    eval_info = run_dir / "eval" / "eval_info.json"
+    timing = run_dir / "train_seconds.txt"
+    if not eval_info.exists():
+        shutil.rmtree(run_dir, ignore_errors=True)
+        run_dir.mkdir(parents=True)
+        start = time.perf_counter()
+        _run(
+            [
+                str(bin_dir / "lerobot-train"), *entry.policy_args, "--policy.push_to_hub=false",
+                "--policy.device=cpu", f"--dataset.repo_id={budget.dataset_repo_id}",
+                f"--dataset.root={budget.dataset_root}", f"--steps={budget.steps}",
+                f"--batch_size={budget.batch_size}", f"--seed={budget.seed}", "--num_workers=1",
+                "--log_freq=100", f"--save_freq={budget.steps}", f"--output_dir={run_dir / 'train'}",
+                "--wandb.enable=false",
+            ],
+            run_dir / "train.log",
+        )
+        timing.write_text(f"{time.perf_counter() - start:.0f}\n")
+        _run(
+            [
+                str(bin_dir / "lerobot-eval"), f"--policy.path={run_dir / 'train/checkpoints/last/pretrained_model'}",
+                "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
+                "--eval.batch_size=1", f"--seed={budget.eval_seed}", f"--output_dir={run_dir / 'eval'}",
+            ],
+            run_dir / "eval.log",
+        )
+    groups = json.loads(eval_info.read_text())["per_group"]
+    return {
+        "label": entry.label,
+        "success": {task: groups[task]["pc_success"] for task in budget.tasks.split(",")},
+        "train_min": int(timing.read_text()) / 60,
+    }
+
+
+def run_entries(entries: dict[str, Entry], budget: Budget, out: Path, bin_dir: Path, progress) -> list[dict]:
+    rows = []
+    for name, entry in progress(entries.items()):
+        rows.append(train_and_eval(name, entry, budget, out, bin_dir))
+    return rows
+
+
+def table(rows: list[dict], budget: Budget) -> str:
+    tasks = budget.tasks.split(",")
+    lines = [
+        f"Same dataset (`{budget.dataset_repo_id}`), {budget.steps} steps at batch {budget.batch_size}, training seed "
+        f"{budget.seed}; lerobot-eval on {budget.n_episodes} episodes per task, seeds from {budget.eval_seed}. "
+        "Random initial weights for every vision encoder.",
+        "",
+        f"| policy | {' | '.join(f'{t} %' for t in tasks)} | mean % | train min |",
+        f"|---|{'---|' * len(tasks)}---|---|",
+    ]
+    for row in rows:
+        rates = [row["success"][t] for t in tasks]
+        lines.append(
+            f"| {row['label']} | {' | '.join(f'{r:.0f}' for r in rates)} | {sum(rates) / len(rates):.1f} "
+            f"| {row['train_min']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_success(rows: list[dict], budget: Budget, path: Path, title: str) -> None:
+    """Grouped bars: success % per task, one colour per policy."""
+    tasks = budget.tasks.split(",")
+    width = 0.8 / len(rows)
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) + 0.3 * len(rows), 3.4))
+    for i, row in enumerate(rows):
+        xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
+        ax.bar(xs, [row["success"][t] for t in tasks], width, label=row["label"])
+    ax.set_xticks(range(len(tasks)), tasks)
+    ax.set_ylabel(f"success % ({budget.n_episodes} episodes)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
