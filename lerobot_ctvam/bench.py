@@ -13,9 +13,9 @@ written into docs/benchmarks.md between markers, with the command and the machin
 
 import argparse
 import platform
-import sys
 import re
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -24,11 +24,17 @@ from pathlib import Path
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_policy_config
-from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from lerobot.utils.constants import (
+    ACTION,
+    OBS_LANGUAGE_ATTENTION_MASK,
+    OBS_LANGUAGE_TOKENS,
+    OBS_STATE,
+)
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from lerobot_ctvam import bench_budget
+from lerobot_ctvam.bench_plots import IMG_DIR, plot_latency, plot_success
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.flow import euler_sample, uniform_noise
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
@@ -46,7 +52,12 @@ def features(image: int) -> tuple[dict, dict]:
 
 def random_clip_dirs(root: Path) -> tuple[str, str]:
     """multi_task_dit loads CLIP with from_pretrained: save randomly initialised CLIP-B/16 models locally."""
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPVisionConfig, CLIPVisionModel
+    from transformers import (
+        CLIPTextConfig,
+        CLIPTextModel,
+        CLIPVisionConfig,
+        CLIPVisionModel,
+    )
 
     vision, text = root / "clip_vision", root / "clip_text"
     CLIPVisionModel(CLIPVisionConfig(patch_size=16, image_size=224)).save_pretrained(vision)
@@ -163,6 +174,7 @@ def bench_latency(repeats: int) -> str:
         "| policy | images | params | chunk | median ms | p95 ms | GFLOP/chunk | GFLOP/s | % of peak |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    bars = []
     with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
         for name, image in tqdm(LATENCY_ROWS, desc="latency"):
             base = name.split(",")[0].replace(" bf16", "")
@@ -178,6 +190,9 @@ def bench_latency(repeats: int) -> str:
                 f"| {name} | 2 x {image} px | {params:.1f}M | {horizon} | {med * 1e3:.1f} | {p95(times) * 1e3:.1f} "
                 f"| {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% |"
             )
+            bars.append((f"{name} ({image} px)", med * 1e3, p95(times) * 1e3))
+    plot_latency(bars, IMG_DIR / "latency.png", "Per-chunk inference latency, batch 1, CPU")
+    lines += ["", "![Per-chunk latency](img/latency.png)"]
     return "\n".join(lines)
 
 
@@ -219,7 +234,7 @@ def write_section(name: str, command: str, table: str) -> None:
     """Replace the section between `<!-- bench:name -->` markers in docs/benchmarks.md (created if absent)."""
     block = f"<!-- bench:{name} -->\n```bash\n{command}\n```\n\nMachine: {machine()}.\n\n{table}\n<!-- /bench:{name} -->"
     text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n"
-    pattern = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->", re.S)
+    pattern = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->", re.DOTALL)
     text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
     DOCS.write_text(text)
 
@@ -232,10 +247,13 @@ def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str)
     )
     chosen = {name: entries[name] for name in args.only} if args.only else entries
     bin_dir = Path(sys.executable).parent  # lerobot-train and lerobot-eval of this environment
-    progress = lambda items: tqdm(list(items), desc=args.bench, unit="run")  # noqa: E731
-    rows = bench_budget.run_entries(chosen, budget, Path(args.output_dir) / args.bench, bin_dir, progress)
-    plot = bench_budget.IMG_DIR / f"{args.bench}.png"
-    bench_budget.plot_success(rows, budget, plot, title)
+    out = Path(args.output_dir) / args.bench
+    rows = [
+        bench_budget.train_and_eval(name, entry, budget, out, bin_dir)
+        for name, entry in tqdm(chosen.items(), desc=args.bench, unit="run")
+    ]
+    plot = IMG_DIR / f"{args.bench}.png"
+    plot_success(rows, args.tasks.split(","), args.n_episodes, plot, title)
     return bench_budget.table(rows, budget) + f"\n\n![{title}](img/{plot.name})"
 
 
@@ -249,7 +267,7 @@ def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
     p.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
     p.add_argument("--seed", type=int, default=1000, help="training seed")
     p.add_argument("--eval_seed", type=int, default=100000, help="first evaluation seed (beyond the recorded ones)")
-    p.add_argument("--output_dir", default="outputs/bench", help="runs go to OUTPUT_DIR/%s/<entry>" % name)
+    p.add_argument("--output_dir", default="outputs/bench", help=f"runs go to OUTPUT_DIR/{name}/<entry>")
     p.add_argument("--only", nargs="*", choices=sorted(entries), help="run a subset of the entries")
 
 

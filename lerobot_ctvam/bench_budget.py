@@ -13,12 +13,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-IMG_DIR = Path(__file__).resolve().parent.parent / "docs" / "img"
 # No pretrained weights can be downloaded here: every vision encoder starts from random weights.
 RANDOM_RESNET = ["--policy.pretrained_backbone_weights=null"]
 
@@ -29,17 +23,26 @@ class Entry:
     policy_args: list[str]
 
 
-# LeRobot's policies with their own optimiser presets, random backbones, and CT-VAM's chunk where the
-# default would not fit a 50-step Fetch episode (ACT: 100 actions open loop). Diffusion samples with DDIM
-# in 8 steps (as the paper compares). CT-VAM is the small preset with the main job's learning rate.
+# LeRobot's policies with their own optimiser presets (CT-VAM: the main job's) and random backbones
+# (GroupNorm in diffusion's ResNet, as Diffusion Policy trains it from scratch). Diffusion's U-Net has
+# Diffusion Policy's original widths (256, 512, 1024): LeRobot's default (512, 1024, 2048) trained at
+# 5.1 s/step on two cores, beyond any shared budget. Chunks fit 50-step Fetch episodes: CT-VAM's H=8 for
+# ACT (its default 100 would run a whole episode open loop), horizon 16 with 8 executed actions for
+# diffusion, which also keeps every frame (its default drops the last 7 of each episode, all of a reach
+# episode) and samples with DDIM in 8 steps, as the paper compares.
 POLICIES = {
     "ctvam": Entry(
         "CT-VAM (small)",
-        ["--policy.type=ctvam", "--policy.preset=small", "--policy.optimizer_lr=1e-3", "--policy.optimizer_lr_backbone=1e-3"],
+        ["--policy.type=ctvam", "--policy.preset=small", "--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4"],
     ),
     "diffusion": Entry(
         "Diffusion",
-        ["--policy.type=diffusion", *RANDOM_RESNET, "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=8"],
+        [
+            "--policy.type=diffusion", *RANDOM_RESNET, "--policy.use_group_norm=true", "--policy.down_dims=[256,512,1024]",
+            "--policy.horizon=16",
+            "--policy.n_action_steps=8", "--policy.drop_n_last_frames=0", "--policy.noise_scheduler_type=DDIM",
+            "--policy.num_inference_steps=8",
+        ],
     ),
     "act": Entry("ACT", ["--policy.type=act", *RANDOM_RESNET, "--policy.chunk_size=8", "--policy.n_action_steps=8"]),
 }
@@ -70,7 +73,7 @@ class Budget:
 
 def _run(cmd: list[str], log: Path) -> None:
     with log.open("w") as f:
-        result = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
+        result = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False)
     if result.returncode:
         raise RuntimeError(f"{cmd[0]} failed (exit {result.returncode}); see {log}")
 
@@ -112,19 +115,14 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: 
     }
 
 
-def run_entries(entries: dict[str, Entry], budget: Budget, out: Path, bin_dir: Path, progress) -> list[dict]:
-    rows = []
-    for name, entry in progress(entries.items()):
-        rows.append(train_and_eval(name, entry, budget, out, bin_dir))
-    return rows
-
-
 def table(rows: list[dict], budget: Budget) -> str:
     tasks = budget.tasks.split(",")
     lines = [
-        f"Same dataset (`{budget.dataset_repo_id}`), {budget.steps} steps at batch {budget.batch_size}, training seed "
-        f"{budget.seed}; lerobot-eval on {budget.n_episodes} episodes per task, seeds from {budget.eval_seed}. "
-        "Random initial weights for every vision encoder.",
+        (
+            f"Same dataset (`{budget.dataset_repo_id}`), {budget.steps} steps at batch {budget.batch_size}, training "
+            f"seed {budget.seed}; lerobot-eval on {budget.n_episodes} episodes per task, seeds from "
+            f"{budget.eval_seed}. Random initial weights for every vision encoder."
+        ),
         "",
         f"| policy | {' | '.join(f'{t} %' for t in tasks)} | mean % | train min |",
         f"|---|{'---|' * len(tasks)}---|---|",
@@ -136,22 +134,3 @@ def table(rows: list[dict], budget: Budget) -> str:
             f"| {row['train_min']:.1f} |"
         )
     return "\n".join(lines)
-
-
-def plot_success(rows: list[dict], budget: Budget, path: Path, title: str) -> None:
-    """Grouped bars: success % per task, one colour per policy."""
-    tasks = budget.tasks.split(",")
-    width = 0.8 / len(rows)
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) + 0.3 * len(rows), 3.4))
-    for i, row in enumerate(rows):
-        xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
-        ax.bar(xs, [row["success"][t] for t in tasks], width, label=row["label"])
-    ax.set_xticks(range(len(tasks)), tasks)
-    ax.set_ylabel(f"success % ({budget.n_episodes} episodes)")
-    ax.set_ylim(0, 100)
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8, frameon=False)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

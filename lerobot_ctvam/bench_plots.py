@@ -1,0 +1,48 @@
+"""Bar charts for docs/benchmarks.md: success per task and policy, latency per policy."""
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+IMG_DIR = Path(__file__).resolve().parent.parent / "docs" / "img"
+
+
+def plot_success(rows: list[dict], tasks: list[str], n_episodes: int, path: Path, title: str) -> None:
+    """Grouped bars: success % per task, one colour per row (``{"label", "success": {task: %}}``)."""
+    width = 0.8 / len(rows)
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) + 0.3 * len(rows), 3.4))
+    for i, row in enumerate(rows):
+        xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
+        ax.bar(xs, [row["success"][task] for task in tasks], width, label=row["label"])
+    ax.set_xticks(range(len(tasks)), tasks)
+    ax.set_ylabel(f"success % ({n_episodes} episodes)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, frameon=False)
+    _save(fig, path)
+
+
+def plot_latency(rows: list[tuple[str, float, float]], path: Path, title: str) -> None:
+    """Horizontal bars of the median per-chunk latency with a line to the p95, rows (name, median ms, p95 ms)."""
+    names, medians, p95s = zip(*rows, strict=True)
+    fig, ax = plt.subplots(figsize=(7.5, 0.45 * len(rows) + 1.2))
+    ys = range(len(rows))
+    ax.barh(ys, medians, color="tab:blue", label="median")
+    ax.hlines(ys, medians, p95s, color="black", linewidth=1, label="to p95")
+    ax.set_yticks(ys, names, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("ms per action chunk (log scale)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, frameon=False, loc="lower right")
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,49 @@
+"""ctvam-bench's equal-budget entries, its tables and its docs sections (the runs themselves are benchmarks)."""
+
+import draccus
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+
+from lerobot_ctvam import bench
+from lerobot_ctvam.bench_budget import ABLATIONS, POLICIES, Budget, table
+from lerobot_ctvam.bench_plots import plot_latency, plot_success
+
+
+@pytest.mark.parametrize("entry", [*POLICIES.values(), *ABLATIONS.values()], ids=lambda e: e.label)
+def test_every_entry_is_a_valid_lerobot_train_policy_flag_set(entry):
+    flags = dict(arg.removeprefix("--policy.").split("=", 1) for arg in entry.policy_args)
+    config_class = PreTrainedConfig.get_choice_class(flags.pop("type"))
+    parsed = draccus.parse(config_class, args=[f"--{k}={v}" for k, v in flags.items()])
+    default = config_class()
+    changed = [k for k in flags if getattr(parsed, k) != getattr(default, k)]
+    assert sorted(changed) == sorted(flags)  # every flag names a real field and changes it
+
+
+def test_ablations_differ_from_the_default_by_one_switch():
+    default = set(ABLATIONS["tars"].policy_args)
+    for name, entry in ABLATIONS.items():
+        if name != "tars":
+            assert len(set(entry.policy_args) - default) == 1, name
+
+
+def test_table_reports_per_task_and_mean_success(tmp_path):
+    budget = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach,push", n_episodes=4, seed=0, eval_seed=9)
+    rows = [{"label": "A", "success": {"reach": 50.0, "push": 25.0}, "train_min": 1.5}]
+    text = table(rows, budget)
+    assert "| A | 50 | 25 | 37.5 | 1.5 |" in text
+    assert "10 steps at batch 2" in text and "4 episodes per task" in text
+    plot_success(rows, ["reach", "push"], 4, tmp_path / "s.png", "t")
+    plot_latency([("a", 10.0, 12.0), ("b", 100.0, 150.0)], tmp_path / "l.png", "t")
+    assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
+
+
+def test_write_section_replaces_only_its_own_markers(tmp_path, monkeypatch):
+    doc = tmp_path / "benchmarks.md"
+    doc.write_text("# B\n\n<!-- bench:a -->\nold a\n<!-- /bench:a -->\n\ntext\n\n<!-- bench:b -->\nold b\n<!-- /bench:b -->\n")
+    monkeypatch.setattr(bench, "DOCS", doc)
+    bench.write_section("a", "ctvam-bench a", "| new |")
+    text = doc.read_text()
+    assert "old a" not in text and "| new |" in text and "ctvam-bench a" in text
+    assert "old b" in text and "text" in text
+    bench.write_section("c", "ctvam-bench c", "| c |")  # absent markers: appended
+    assert doc.read_text().rstrip().endswith("<!-- /bench:c -->")
