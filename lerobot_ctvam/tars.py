@@ -50,9 +50,10 @@ class TARSAttention(nn.Module):
         self.n_heads = n_heads
         self.norm = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
+        # "plain" has one K/V projection for every stream. It is registered once, not under each stream's
+        # name: safetensors keeps one copy of tied tensors, and the checkpoint would then lack the aliases.
         if mode == "plain":
-            shared = StreamKV(dim, n_heads)
-            self.kv = nn.ModuleDict({b: shared for b in STREAMS})
+            self.kv = StreamKV(dim, n_heads)
         else:
             self.kv = nn.ModuleDict({b: StreamKV(dim, n_heads) for b in STREAMS})
         if mode == "tars":
@@ -60,17 +61,20 @@ class TARSAttention(nn.Module):
             self.gate_dense = nn.Parameter(torch.tensor(float(gate_init)))
         self.out = nn.Linear(dim, dim)
 
+    def stream_kv(self, stream: str) -> StreamKV:
+        return self.kv if self.mode == "plain" else self.kv[stream]
+
     def gates(self) -> dict[str, Tensor | float]:
         return {"self": 1.0, "aq": self.gate_aq, "dense": self.gate_dense, "task": 1.0}
 
     def memory_kv(self, memories: dict[str, Tensor]) -> dict[str, KV]:
         """K/V of the memory streams, (B, M_b, d) tokens each -> reusable across flow steps."""
-        return {b: self.kv[b](memories[b]) for b in MEMORY_STREAMS}
+        return {b: self.stream_kv(b)(memories[b]) for b in MEMORY_STREAMS}
 
     def _query_and_streams(self, x: Tensor, memory_kv: dict[str, KV]) -> tuple[Tensor, dict[str, KV]]:
         b, h, d = x.shape
         q = self.q(self.norm(x)).view(b, h, self.n_heads, d // self.n_heads).transpose(1, 2)
-        streams = {"self": self.kv["self"](x)}
+        streams = {"self": self.stream_kv("self")(x)}
         for name in MEMORY_STREAMS:
             k, v = memory_kv[name]
             streams[name] = (k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1))  # aq K/V has batch 1

@@ -175,6 +175,21 @@ def test_loading_by_repo_id_from_hub_cache_offline(trained, tmp_path, monkeypatc
     )
 
 
+@pytest.mark.parametrize(
+    "switches",
+    [{"attention": "plain"}, {"attention": "shared_softmax"}, {"learnable_action_queries": False}, {"num_action_queries": 4}],
+)
+def test_every_ablation_round_trips_through_a_checkpoint(switches, tmp_path):
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config(**switches)).eval()
+    policy.save_pretrained(tmp_path)
+    loaded = CTVAMPolicy.from_pretrained(tmp_path).eval()
+    batch = tiny_batch(policy.config, batch_size=2)
+    noise = torch.rand(2, policy.config.chunk_size, 4) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.predict_action_chunk(batch, noise=noise), policy.predict_action_chunk(batch, noise=noise))
+
+
 def test_incompatible_checkpoint_is_refused(trained, tmp_path):
     policy, *_ = trained
     policy.save_pretrained(tmp_path)
