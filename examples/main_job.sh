@@ -6,8 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-5000}"          # about 19 minutes on two CPU cores
-EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task (reach: 4x, its episodes are short)
+STEPS="${CTVAM_STEPS:-6000}"          # about 18 minutes on two CPU cores
+EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task (reach: 16x, its episodes are short)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-20}"
 
 bash examples/setup_venv.sh
@@ -17,12 +17,13 @@ rm -rf "$OUT/train" "$OUT/eval"
 mkdir -p "$OUT"
 start=$SECONDS
 
-echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((4 * EPISODES))) -> $OUT/data"
-"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((4 * EPISODES))}" \
+echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((16 * EPISODES))) -> $OUT/data"
+"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((16 * EPISODES))}" \
     --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true
 
 echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
-"$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
+# One torch thread: the data-loader worker needs the other core to decode the videos (89 vs 75 samples/s).
+OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     --policy.optimizer_lr=3e-4 --policy.optimizer_lr_backbone=3e-4 \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$STEPS" \

@@ -123,7 +123,9 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
                     for observation, action in steps:
                         frame = observation_to_frame(observation, env_cfg)
                         dataset.add_frame({**frame, ACTION: action, "task": env.task_description})
-                    dataset.save_episode()
+                    # In-process encoding: for a few 96 px frames, starting LeRobot's per-episode process
+                    # pool costs more than the encoding itself (100 reach episodes: 22 s instead of 32 s).
+                    dataset.save_episode(parallel_encoding=False)
                     kept += 1
                     progress.update()
             finally:

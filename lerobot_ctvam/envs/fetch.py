@@ -40,10 +40,13 @@ FPS = 25  # Fetch's control rate: 20 substeps of 2 ms per step.
 EPISODE_LENGTH = 50  # Fetch's default max_episode_steps.
 # Camera names in gymnasium-robotics' Fetch XML (robot.xml), keyed by our view names.
 CAMERAS = {"external": "external_camera_0", "gripper": "gripper_camera_rgb"}
-# Wrist view pose relative to the grip site (metres, world frame): 15 cm behind, 6 cm above, looking
-# at a point 6 cm ahead of and 3 cm below the fingertips. See _remount_gripper_camera.
-WRIST_EYE_OFFSET = np.array([-0.15, 0.0, 0.06])
-WRIST_LOOK_OFFSET = np.array([0.06, 0.0, -0.03])
+# Camera poses relative to the grip site at reset (metres, world frame), as (eye, look-at) offsets.
+# Wrist view: 15 cm behind and 6 cm above the fingertips, looking 6 cm ahead of and 3 cm below them.
+WRIST_VIEW = (np.array([-0.15, 0.0, 0.06]), np.array([0.06, 0.0, -0.03]))
+# External view: 80 cm to the robot's left and 50 cm above the gripper, looking at the workspace (the
+# cube of +-15 cm around the gripper that reach goals and objects are drawn from). From the side the arm
+# seldom hides a goal; Fetch's own camera faces the robot, and the arm hides goals behind the gripper.
+EXTERNAL_VIEW = (np.array([0.0, 0.8, 0.5]), np.array([0.0, 0.0, -0.05]))
 # The offscreen framebuffer is sized to the largest requested image; software EGL here fails to
 # allocate one between 8192 and 16384 px, so we refuse anything above this well-tested bound.
 MAX_IMAGE_SIZE = 2048
@@ -122,7 +125,8 @@ class FetchEnv(gym.Env):
             width=max(observation_width, visualization_width),
             height=max(observation_height, visualization_height),
         )
-        _remount_gripper_camera(self._sim)
+        _mount_cameras(self._sim)
+        _show_success_region(self._sim)
         self._camera_renderer = mujoco.Renderer(self._sim.model, observation_height, observation_width)
         self._video_renderer = mujoco.Renderer(self._sim.model, visualization_height, visualization_width)
         self._steps = 0
@@ -185,19 +189,23 @@ class FetchEnv(gym.Env):
         return {"pixels": pixels, "agent_pos": state}
 
 
-def _remount_gripper_camera(sim) -> None:
-    """Move ``gripper_camera_rgb`` behind and above the fingers, looking down at the fingertips.
+def _mount_cameras(sim) -> None:
+    """Aim both views at the workspace (see WRIST_VIEW and EXTERNAL_VIEW).
 
-    As shipped, the camera sits 3.5 cm below the grip site, so it is inside the table whenever the
-    fingers are at block height. It stays on the same gripper body (so it moves with the hand); the
-    gripper's orientation is held fixed by Fetch, so offsets taken in the world frame stay valid.
+    As shipped, ``gripper_camera_rgb`` sits 3.5 cm below the grip site, so it is inside the table
+    whenever the fingers are at block height; it stays on the gripper body (so it moves with the hand),
+    and as Fetch holds the gripper's orientation fixed, offsets taken in the world frame stay valid.
     """
-    camera = sim.model.camera(CAMERAS["gripper"]).id
-    body = sim.model.cam_bodyid[camera]
     grip = sim.data.site("robot0:grip").xpos
-    eye = grip + WRIST_EYE_OFFSET
-    forward = grip + WRIST_LOOK_OFFSET - eye
-    forward /= np.linalg.norm(forward)
+    for view, (eye_offset, look_offset) in (("gripper", WRIST_VIEW), ("external", EXTERNAL_VIEW)):
+        _look_at(sim, CAMERAS[view], eye=grip + eye_offset, target=grip + look_offset)
+
+
+def _look_at(sim, camera_name: str, eye: np.ndarray, target: np.ndarray) -> None:
+    """Place a camera (in its own body's frame) at world point ``eye``, looking at ``target``, image up = +z."""
+    camera = sim.model.camera(camera_name).id
+    body = sim.model.cam_bodyid[camera]
+    forward = (target - eye) / np.linalg.norm(target - eye)
     # MuJoCo cameras look along their -z axis with +y up in the image.
     up = np.array([0.0, 0.0, 1.0]) - forward[2] * forward
     up /= np.linalg.norm(up)
@@ -205,6 +213,14 @@ def _remount_gripper_camera(sim) -> None:
     body_rot = sim.data.xmat[body].reshape(3, 3)
     sim.model.cam_pos[camera] = body_rot.T @ (eye - sim.data.xpos[body])
     mujoco.mju_mat2Quat(sim.model.cam_quat[camera], (body_rot.T @ world_rot).flatten())
+
+
+def _show_success_region(sim) -> None:
+    """Draw the red target as the region that counts as success: a translucent sphere whose radius is
+    the task's distance threshold (5 cm), instead of Fetch's 2 cm marker (2-3 px in a 96 px view)."""
+    target = sim.model.site("target0").id
+    sim.model.site_size[target] = sim.distance_threshold
+    sim.model.site_rgba[target] = [1.0, 0.0, 0.0, 0.5]
 
 
 def create_fetch_envs(
