@@ -28,7 +28,7 @@ OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$STEPS" \
     --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" \
-    | { grep --line-buffered -oE "step:[0-9]+ .*loss:[0-9.]+ .*|End of training" || true; }
+    | { grep --line-buffered -oE "step:[0-9.]+[KM]? .*loss:[0-9.]+|End of training" || true; }
 
 echo "== [3/3] evaluating with async FCI in the sim ($EVAL_EPISODES episodes per task) -> $OUT/eval"
 "$BIN/ctvam-eval-async" --policy.path="$OUT/train/checkpoints/last/pretrained_model" \
