@@ -43,9 +43,6 @@ class RecordConfig:
     overwrite: bool = False
     # Give up on a task after this many episode attempts per kept episode.
     max_attempts_per_episode: int = 3
-    # Expert steps recorded after each success: the expert stops just inside the 5 cm success radius,
-    # and a policy imitating that stopping point lands on either side of it.
-    settle_steps: int = 4
 
     def __post_init__(self):
         if not isinstance(self.env, FetchEnvConfig):
@@ -57,8 +54,6 @@ class RecordConfig:
         unknown = sorted(set(self.episodes) - set(parse_tasks(self.tasks)))
         if unknown:
             raise ValueError(f"--episodes names {unknown}, which are not among the recorded tasks {self.tasks}.")
-        if self.settle_steps < 0:
-            raise ValueError(f"settle_steps must be at least 0, got {self.settle_steps}.")
         if any(n < 1 for n in self.episodes.values()):
             raise ValueError(f"Every per-task episode count must be at least 1, got {self.episodes}.")
         for task in parse_tasks(self.tasks):
@@ -121,7 +116,7 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
                         raise RuntimeError(
                             f"The {task} expert succeeded in only {kept} of {kept + dropped} episodes."
                         )
-                    steps, success = run_expert_episode(env, seed=cfg.seed + kept + dropped, settle_steps=cfg.settle_steps)
+                    steps, success = run_expert_episode(env, seed=cfg.seed + kept + dropped)
                     if not success:
                         dropped += 1
                         continue

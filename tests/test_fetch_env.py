@@ -145,19 +145,6 @@ def test_expert_solves_a_few_seeds(task):
         assert actions.dtype == np.float32 and np.abs(actions).max() <= 1.0
 
 
-def test_settle_steps_carry_the_demonstration_onto_the_goal():
-    env = FetchEnv("reach", 8, 8, 8, 8)
-    try:
-        plain, _ = run_expert_episode(env, seed=0)
-        at_success = np.linalg.norm(env.sim_state().grip_pos - env.sim_state().goal)
-        settled, success = run_expert_episode(env, seed=0, settle_steps=4)
-        settled_distance = np.linalg.norm(env.sim_state().grip_pos - env.sim_state().goal)
-    finally:
-        env.close()
-    assert success and len(settled) == len(plain) + 4
-    assert settled_distance < 0.7 * at_success, (at_success, settled_distance)
-
-
 def test_lerobot_eval_reports_each_task_with_videos(tmp_path):
     """lerobot-eval itself, with a random ACT policy: per-task and overall success, and videos."""
     out = tmp_path / "eval"

@@ -111,7 +111,6 @@ def test_refuses_non_empty_directory_unless_overwrite(tmp_path):
         (["--episodes_per_task=0"], "episodes_per_task"),
         (["--tasks=reach", "--episodes={push: 3}"], "not among the recorded tasks"),
         (["--tasks=reach", "--episodes={reach: 0}"], "at least 1"),
-        (["--settle_steps=-1"], "settle_steps"),
     ],
 )
 def test_bad_arguments_raise_value_error(tmp_path, args, message):

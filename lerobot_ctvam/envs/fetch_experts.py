@@ -97,15 +97,8 @@ def make_expert(task: str):
     return EXPERTS[task]()
 
 
-def run_expert_episode(
-    env: FetchEnv, seed: int, settle_steps: int = 0
-) -> tuple[list[tuple[dict, np.ndarray]], bool]:
-    """Roll the task's expert out from ``env.reset(seed=seed)``: ``([(observation, action), ...], success)``.
-
-    The episode ends at success (or at the time limit). ``settle_steps`` more expert steps are taken
-    and returned after a success, so a demonstration ends on the goal rather than just inside the
-    success radius; ``success`` is that of the episode proper.
-    """
+def run_expert_episode(env: FetchEnv, seed: int) -> tuple[list[tuple[dict, np.ndarray]], bool]:
+    """Roll the task's expert out from ``env.reset(seed=seed)``: ``([(observation, action), ...], success)``."""
     expert = make_expert(env.task)
     expert.reset()
     obs, _ = env.reset(seed=seed)
@@ -115,13 +108,7 @@ def run_expert_episode(
         steps.append((obs, action))
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
-            break
-    success = bool(info["is_success"])
-    for _ in range(settle_steps if success else 0):
-        action = expert(env.sim_state())
-        steps.append((obs, action))
-        obs, *_ = env.step(action)
-    return steps, success
+            return steps, bool(info["is_success"])
 
 
 def measure(tasks: list[str], seeds: int, image_size: int = 32) -> dict[str, float]:
