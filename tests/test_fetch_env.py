@@ -89,7 +89,6 @@ def test_render_is_the_external_view_at_visualization_size():
         env.close()
 
 
-
 def test_external_view_shows_the_success_region():
     """The goal is drawn at the success radius and the external camera frames the workspace."""
     env = FetchEnv("reach")
@@ -99,11 +98,12 @@ def test_external_view_shows_the_success_region():
             obs, _ = env.reset(seed=seed)
             rgb = obs["pixels"]["external"].astype(int)
             red_pixels.append(int(((rgb[..., 0] > 120) & (rgb[..., 1] < 90) & (rgb[..., 2] < 90)).sum()))
-        # Fetch's own 2 cm marker seen by its own camera covers under 20 px of this 96 px view.
+        # Fetch's own 2 cm marker seen by its own camera: a median of 20 px (5-35) over these seeds.
         assert np.median(red_pixels) > 60, red_pixels
         assert sum(p > 3 for p in red_pixels) >= 8, red_pixels
     finally:
         env.close()
+
 
 @pytest.mark.parametrize(
     "kwargs, message",
