@@ -93,6 +93,10 @@ class CTVAMConfig(PreTrainedConfig):
         gate_init: initial value of the learned gates gamma_aq and gamma_dense.
         tau_min / tau_max: clip range of the Beta(2, 2) flow time during training.
         num_inference_steps: N_FE Euler steps from noise (tau=0) to data (tau=1).
+        do_mask_loss_for_padding: leave the copy-padded actions past an episode's end out of the loss
+            (LeRobot repeats the last action there). False, as in LeRobot's Diffusion Policy: async
+            execution runs a chunk's later positions, and for episodes shorter than a chunk (Fetch reach
+            ends within 1-5 steps) only the padding teaches them anything.
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
     """
@@ -146,6 +150,7 @@ class CTVAMConfig(PreTrainedConfig):
     tau_min: float = 0.001
     tau_max: float = 0.999
     num_inference_steps: int = 8
+    do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
 
     # Training preset

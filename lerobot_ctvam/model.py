@@ -119,12 +119,12 @@ class CTVAM(nn.Module):
         return v.view(-1, self.config.chunk_size, self.action_dim)
 
     def loss(self, obs: Observation, actions: Tensor, action_is_pad: Tensor | None, reduction: str = "mean") -> Tensor:
-        """Masked rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss)."""
+        """Rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss), padding masked if configured."""
         noise = uniform_noise(actions.shape, device=actions.device, dtype=actions.dtype)
         tau = sample_flow_time(actions.shape[0], self.config.tau_min, self.config.tau_max, device=actions.device)
         pred = self.velocity(interpolate(noise, actions, tau), tau, self.encode(obs))
         mask = torch.ones_like(actions, dtype=torch.bool)
-        if action_is_pad is not None:
+        if action_is_pad is not None and self.config.do_mask_loss_for_padding:
             mask = mask & ~action_is_pad[..., None]
         return masked_mse(pred, velocity_target(noise, actions), mask, reduction)
 
