@@ -122,6 +122,20 @@ def test_training_reduces_the_loss_on_a_fixed_batch():
     assert sum(losses[-4:]) < 0.6 * sum(losses[:4])
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_copy_padded_actions_count_in_the_loss_unless_masked(masked):
+    """By default the padding past an episode's end is supervised (async runs those chunk positions)."""
+    policy = CTVAMPolicy(tiny_config(do_mask_loss_for_padding=masked))
+    batch = tiny_batch(policy.config, batch_size=2)
+    padded = {**batch, "action_is_pad": batch["action_is_pad"].clone()}
+    padded["action_is_pad"][:, 5:] = True
+    losses = []
+    for b in (batch, padded):
+        torch.manual_seed(0)  # the same noise and flow times for both
+        losses.append(policy(b)[0].item())
+    assert (losses[0] != losses[1]) == masked
+
+
 def test_paper_preset_has_68m_parameters():
     counts = count_parameters(CTVAMPolicy(libero_shaped_config("paper")))
     assert abs(counts["total"] - 68e6) <= 0.05 * 68e6
