@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-6000}"          # about 19 minutes on two CPU cores
+STEPS="${CTVAM_STEPS:-6000}"          # 19-22 minutes on two CPU cores
 EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task (reach: 16x, its episodes are short)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-20}"
 
