@@ -27,6 +27,47 @@ def dinov3_config_from(config: CTVAMConfig) -> DINOv3ViTConfig:
     )
 
 
+def prime_factors(n: int) -> list[int]:
+    factors, p = [], 2
+    while n > 1:
+        while n % p == 0:
+            factors.append(p)
+            n //= p
+        p += 1
+    return factors
+
+
+class ConvStem(nn.Module):
+    """Early convolutions in place of the ViT's one-layer patchify (Xiao et al. 2021, "Early convolutions
+    help transformers see better"): 3x3 convolutions whose strides multiply to the patch size, then a 1x1
+    projection, so the token grid is unchanged. Small objects (a 5 cm block is ~6 px of a 96 px view)
+    get local edge detectors and a receptive field that overlaps the neighbouring patches.
+    """
+
+    def __init__(self, hidden_size: int, patch_size: int):
+        super().__init__()
+        layers, channels = [], 3
+        strides = prime_factors(patch_size)
+        for i, stride in enumerate(strides):
+            out = max(16, hidden_size >> (len(strides) - 1 - i))
+            kernel = 3 if stride <= 3 else stride
+            layers += [
+                nn.Conv2d(channels, out, kernel, stride, padding=(kernel - stride + 1) // 2, bias=False),
+                nn.GroupNorm(8 if out % 8 == 0 else 1, out),
+                nn.GELU(),
+            ]
+            channels = out
+        self.convs = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(channels, hidden_size, 1)
+
+    @property
+    def weight(self) -> Tensor:
+        return self.proj.weight  # transformers' DINOv3 embeddings read the input dtype from the patchify's weight
+
+    def forward(self, pixel_values: Tensor) -> Tensor:
+        return self.proj(self.convs(pixel_values))  # (N, 3, S, S) -> (N, d_b, S / patch, S / patch)
+
+
 def record_backbone_architecture(config: CTVAMConfig, vit_config: DINOv3ViTConfig) -> None:
     """Write a loaded backbone's architecture into the CT-VAM config so the checkpoint can rebuild it offline."""
     config.backbone_hidden_size = vit_config.hidden_size
@@ -48,6 +89,8 @@ class DINOv3Taps(nn.Module):
             record_backbone_architecture(config, self.vit.config)
         else:
             self.vit = DINOv3ViTModel(dinov3_config_from(config))
+        if config.backbone_conv_stem:
+            self.vit.embeddings.patch_embeddings = ConvStem(config.backbone_hidden_size, config.backbone_patch_size)
         if max(config.visual_layers) > config.backbone_num_layers:
             raise ValueError(
                 f"visual_layers {config.visual_layers} exceed the backbone depth {config.backbone_num_layers}."

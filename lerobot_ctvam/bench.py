@@ -4,6 +4,7 @@
     ctvam-bench train-throughput   # samples/s of forward + backward + AdamW step
     ctvam-bench success --dataset.root=DIR    # Fetch success at an equal budget: CT-VAM, diffusion, ACT
     ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
+    ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
 
 Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
 7-D action); success and ablations train on a recorded Fetch dataset (see bench_budget.py). All use
@@ -33,7 +34,7 @@ from lerobot.utils.constants import (
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from lerobot_ctvam import bench_budget
+from lerobot_ctvam import bench_budget, learning_curve
 from lerobot_ctvam.bench_plots import IMG_DIR, plot_latency, plot_success
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.flow import euler_sample, uniform_noise
@@ -281,7 +282,21 @@ def main() -> None:
     thr.add_argument("--repeats", type=int, default=5)
     add_budget_args(sub, "success", bench_budget.POLICIES, "Fetch success of CT-VAM, diffusion, ACT at one budget")
     add_budget_args(sub, "ablations", bench_budget.ABLATIONS, "CT-VAM ablations at one budget")
+    curve = sub.add_parser("curve", help="async FCI success of every checkpoint of a run against training minutes")
+    curve.add_argument("--train_dir", required=True, help="lerobot-train's --output_dir (holds checkpoints/)")
+    curve.add_argument("--train_log", required=True, help="lerobot-train's log (its first line starts the clock)")
+    curve.add_argument("--tasks", default="reach,push,pick_and_place")
+    curve.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
+    curve.add_argument("--seed", type=int, default=1000, help="first evaluation seed")
+    curve.add_argument("--control_period_s", type=float, default=0.04)
+    curve.add_argument("--overlap", type=int, default=4)
+    curve.add_argument("--title", default="CT-VAM small on Fetch: async FCI success against training time")
+    curve.add_argument("--output_dir", default="outputs/curve")
     args = parser.parse_args()
+    if args.bench == "curve":
+        print(learning_curve.evaluate_curve(args))
+        print(f"\nplot: {Path(args.output_dir) / 'learning_curve.png'}")
+        return
     if args.bench == "latency":
         table = bench_latency(args.repeats)
     elif args.bench == "train-throughput":

@@ -46,3 +46,24 @@ def _save(fig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_curve(points: list[dict], tasks: list[str], path: Path, title: str) -> None:
+    """Success % (Wilson 95% bars) against training minutes, one line per task.
+
+    points: ``{"minutes", "wins": {task: successes}, "n": episodes}`` per checkpoint."""
+    from lerobot_ctvam.stats import wilson_interval
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    minutes = [p["minutes"] for p in points]
+    for task in tasks:
+        rates = [100 * p["wins"][task] / p["n"] for p in points]
+        bounds = [wilson_interval(p["wins"][task], p["n"]) for p in points]
+        errors = [[r - 100 * lo for r, (lo, _) in zip(rates, bounds)], [100 * hi - r for r, (_, hi) in zip(rates, bounds)]]
+        ax.errorbar(minutes, rates, yerr=errors, marker="o", capsize=3, label=task)
+    ax.set_xlabel("training minutes (2 CPU cores)")
+    ax.set_ylabel(f"success % ({points[0]['n']} episodes, 95% CI)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, frameon=False)
+    _save(fig, path)

@@ -31,11 +31,13 @@ PRESETS: dict[str, dict] = {
         backbone_gated_mlp=True,
         backbone_patch_size=16,
         backbone_num_registers=4,
+        backbone_conv_stem=False,
         visual_layers=[2, 4, 6, 8, 10, 12],
         dim_model=512,
         n_heads=8,
         dim_feedforward=2048,
         n_fusion_blocks=3,
+        image_random_shift=0,
     ),
     # A 2-layer DINOv3-architecture ViT at 96 px with 12 px patches (an 8 x 8 grid) and a 2-layer decoder
     # at d=96: trained from scratch on two CPU cores in the main job (examples/main_job.sh).
@@ -48,11 +50,13 @@ PRESETS: dict[str, dict] = {
         backbone_gated_mlp=False,
         backbone_patch_size=12,
         backbone_num_registers=4,
+        backbone_conv_stem=False,
         visual_layers=[1, 2],
         dim_model=96,
         n_heads=4,
         dim_feedforward=384,
         n_fusion_blocks=1,
+        image_random_shift=4,
     ),
 }
 
@@ -79,11 +83,20 @@ class CTVAMConfig(PreTrainedConfig):
             backbone is refused (a frozen random backbone is a silent failure).
         image_size: square input resolution of the backbone (the processor resizes to it).
         backbone_*: DINOv3 architecture (hidden size, depth, heads, FFN size, SwiGLU, patch, registers).
+        backbone_conv_stem: replace the ViT's patchify by a stack of strided 3x3 convolutions (same token
+            grid), for backbones trained from scratch; refused with pretrained weights.
         visual_layers: 1-based backbone layers tapped as visual memories, one per decoder layer, so the
             decoder depth is len(visual_layers).
         dim_model: policy width d. n_heads: attention heads of the decoder and the fusion.
         dim_feedforward: hidden size of the decoder and fusion FFNs.
         n_fusion_blocks: M_f wrist-query cross-attention blocks (weights shared across visual layers).
+        num_keypoints: K spatial soft-argmax keypoints per view, frame and tapped layer (Diffusion Policy's
+            readout), as extra tokens of the dense stream; 0 disables them.
+        aux_target_key: a dataset key the model learns to predict from its visual tokens, in training only
+            (e.g. observation.environment_state, the block and goal positions ctvam-record --positions=true
+            stores). Its prediction, never the key itself, joins the dense stream, so the policy runs on
+            pixels alone; a sim-only aid: such data does not exist on a real robot. None disables it.
+        aux_loss_weight: weight of the auxiliary MSE (on the normalised target) in the training loss.
         attention: "tars" (per-stream K/V and softmax, gated sum), "shared_softmax" (per-stream K/V, one
             softmax over all streams, VLA-Adapter style) or "plain" (one K/V projection and one softmax
             over all tokens: a flow-matching transformer without TARS).
@@ -97,6 +110,8 @@ class CTVAMConfig(PreTrainedConfig):
             (LeRobot repeats the last action there). False, as in LeRobot's Diffusion Policy: async
             execution runs a chunk's later positions, and for episodes shorter than a chunk (Fetch reach
             ends within 1-5 steps) only the padding teaches them anything.
+        image_random_shift: training-only augmentation: each sample's camera images move by a random
+            integer offset of up to this many pixels (replicate-padded; DrQ's random shift). 0 disables it.
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
     """
@@ -116,6 +131,8 @@ class CTVAMConfig(PreTrainedConfig):
             # Images are normalised with ImageNet statistics for the backbone (see processor_ctvam).
             "VISUAL": NormalizationMode.MEAN_STD,
             "STATE": NormalizationMode.MEAN_STD,
+            # Privileged sim state (observation.environment_state): only ever an auxiliary target.
+            "ENV": NormalizationMode.MEAN_STD,
             # Rectified flow starts from U[-1, 1] noise, so actions live in [-1, 1].
             "ACTION": NormalizationMode.MIN_MAX,
         }
@@ -132,6 +149,7 @@ class CTVAMConfig(PreTrainedConfig):
     backbone_gated_mlp: bool | None = None
     backbone_patch_size: int | None = None
     backbone_num_registers: int | None = None
+    backbone_conv_stem: bool | None = None
     visual_layers: list[int] | None = None
 
     # Fusion and decoder
@@ -139,6 +157,9 @@ class CTVAMConfig(PreTrainedConfig):
     n_heads: int | None = None
     dim_feedforward: int | None = None
     n_fusion_blocks: int | None = None
+    num_keypoints: int = 0
+    aux_target_key: str | None = None
+    aux_loss_weight: float = 1.0
     attention: Literal["tars", "shared_softmax", "plain"] = "tars"
     num_action_queries: int = 32
     learnable_action_queries: bool = True
@@ -154,6 +175,7 @@ class CTVAMConfig(PreTrainedConfig):
     inference_autocast_bf16: bool = False
 
     # Training preset
+    image_random_shift: int | None = None
     optimizer_lr: float = 1e-4
     optimizer_lr_backbone: float = 1e-4
     optimizer_weight_decay: float = 1e-4
@@ -190,6 +212,11 @@ class CTVAMConfig(PreTrainedConfig):
                 f"visual_layers must be a non-empty list of backbone layers in 1..{self.backbone_num_layers}, "
                 f"got {self.visual_layers}."
             )
+        if not 0 <= self.image_random_shift < self.image_size // 2:
+            raise ValueError(
+                f"image_random_shift must be in [0, image_size / 2) = [0, {self.image_size // 2}), "
+                f"got {self.image_random_shift}."
+            )
         if self.num_action_queries < 1:
             raise ValueError(f"num_action_queries must be >= 1, got {self.num_action_queries}.")
         if not 0.0 <= self.tau_min < self.tau_max <= 1.0:
@@ -201,6 +228,11 @@ class CTVAMConfig(PreTrainedConfig):
                 "freeze_backbone=True with a randomly initialised backbone (vision_backbone=None) would "
                 "train on fixed random features. Pass --policy.vision_backbone=<hub id or path> to load "
                 "pretrained DINOv3 weights, or leave freeze_backbone unset."
+            )
+        if self.backbone_conv_stem and self.vision_backbone is not None:
+            raise ValueError(
+                "backbone_conv_stem=True would replace the pretrained backbone's patch embedding with random "
+                f"convolutions ({self.vision_backbone}); it is for backbones trained from scratch."
             )
         if self.scheduler_warmup_steps < 0:
             raise ValueError(f"scheduler_warmup_steps must be >= 0, got {self.scheduler_warmup_steps}.")
@@ -261,6 +293,13 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(f"CT-VAM needs the proprioceptive state '{OBS_STATE}' among the input features.")
         if self.action_feature is None:
             raise ValueError(f"CT-VAM needs '{ACTION}' among the output features.")
+        if self.aux_target_key is not None:
+            target = self.input_features.get(self.aux_target_key)
+            if target is None or len(target.shape) != 1:
+                raise ValueError(
+                    f"aux_target_key '{self.aux_target_key}' must be a vector among the dataset's features; "
+                    f"got {target}. Vectors here: {[k for k, f in self.input_features.items() if len(f.shape) == 1]}."
+                )
         for key, ft in self.image_features.items():
             if len(ft.shape) != 3 or ft.shape[0] != 3:
                 raise ValueError(f"Camera '{key}' must be an RGB image of shape (3, H, W), got {ft.shape}.")

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from lerobot_ctvam.async_queue import MODES, AsyncChunkQueue, ControlClock
 from lerobot_ctvam.fci_plots import ActionTrace, plot_action_traces
+from lerobot_ctvam.stats import wilson_interval
 
 PLOTTED_MODES = ("sync", "async", "fci")  # the action-trace figure: the two anchors and FCI
 
@@ -163,6 +164,7 @@ def summarize(episodes: list[EpisodeResult], control_period_s: float) -> dict:
     latencies = np.concatenate([e.latencies_s for e in episodes])
     switch = np.concatenate([e.switch_jumps for e in episodes])
     inside = np.concatenate([e.inside_jumps for e in episodes])
+    n_success = sum(e.success for e in episodes)
 
     def stats(x: np.ndarray, reduce) -> float | None:
         return float(reduce(x)) if len(x) else None
@@ -170,6 +172,9 @@ def summarize(episodes: list[EpisodeResult], control_period_s: float) -> dict:
     return {
         "n_episodes": len(episodes),
         "pc_success": 100.0 * float(np.mean([e.success for e in episodes])),
+        **dict(
+            zip(("pc_success_ci_low", "pc_success_ci_high"), (100.0 * x for x in wilson_interval(n_success, len(episodes))))
+        ),
         "n_actions": float(n_actions.mean()),
         "T_s": float(duration.mean()),
         "stall_s": float(stall.mean()),
@@ -188,6 +193,8 @@ def summarize(episodes: list[EpisodeResult], control_period_s: float) -> dict:
 
 COLUMNS = [  # (header, key, scale, format)
     ("success %", "pc_success", 1, "{:.1f}"),
+    ("95% CI", ("pc_success_ci_low", "pc_success_ci_high"), 1, "{:.1f}"),
+    ("episodes", "n_episodes", 1, "{:d}"),
     ("N", "n_actions", 1, "{:.1f}"),
     ("T s", "T_s", 1, "{:.3f}"),
     ("S ms", "stall_s", 1e3, "{:.1f}"),
@@ -200,6 +207,12 @@ COLUMNS = [  # (header, key, scale, format)
     ("jump inside mean/max", ("inside_jump_mean", "inside_jump_max"), 1, "{:.3f}"),
     ("overrun ms", "overrun_s", 1e3, "{:.1f}"),
 ]
+
+
+SUCCESS_RULE = (
+    "success: episodes that reached is_success, with the Wilson 95% interval. The Fetch suite draws a start "
+    "that is already solved again (FetchEnv.reset), so every counted episode needed the policy to act."
+)
 
 
 def format_table(results: dict[str, dict[str, dict]]) -> str:
@@ -319,6 +332,7 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
     }
     (output_dir / "eval_async_info.json").write_text(json.dumps(info, indent=2))
     print(format_table(results))
+    print(SUCCESS_RULE)
     print(f"Wrote {output_dir / 'eval_async_info.json'}")
     return info
 

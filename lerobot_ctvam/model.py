@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import torch
 from lerobot.policies.act.modeling_act import ACTSinusoidalPositionEmbedding2d
+from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax
 from torch import Tensor, nn
 
 from lerobot_ctvam.backbone import DINOv3Taps
@@ -47,8 +48,36 @@ class FlowTimeEmbedding(nn.Module):
         return self.mlp(torch.cat([angles.sin(), angles.cos()], dim=-1).to(self.mlp[0].weight.dtype))
 
 
+class PerceptionHead(nn.Module):
+    """Training-only auxiliary target read from the visual tokens, fed back to the decoder as one token.
+
+    Every patch token of every view and frame is squeezed to a few channels and the whole grid goes
+    through an MLP (a linear map over the grid can tell *where* a token lit up); its prediction of the
+    target (e.g. the block and goal positions a sim records) is supervised in training and joins the
+    dense stream as a token, like the proprio state. At run time the prediction comes from pixels only.
+    """
+
+    def __init__(self, dim: int, n_tokens: int, target_dim: int, squeeze: int = 16, hidden: int = 256):
+        super().__init__()
+        self.squeeze = nn.Linear(dim, squeeze)
+        self.mlp = nn.Sequential(nn.Linear(n_tokens * squeeze, hidden), nn.GELU(), nn.Linear(hidden, target_dim))
+        self.token = nn.Linear(target_dim, dim)
+
+    def forward(self, patch_tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, N, d) patch tokens of all views and frames -> prediction (B, d_t), token (B, 1, d)."""
+        prediction = self.mlp(self.squeeze(patch_tokens).flatten(1))
+        return prediction, self.token(prediction)[:, None]
+
+
 class CTVAM(nn.Module):
-    def __init__(self, config: CTVAMConfig, state_dim: int, action_dim: int, load_pretrained_backbone: bool):
+    def __init__(
+        self,
+        config: CTVAMConfig,
+        state_dim: int,
+        action_dim: int,
+        load_pretrained_backbone: bool,
+        aux_target_dim: int = 0,
+    ):
         super().__init__()
         d = config.dim_model
         self.config = config
@@ -61,6 +90,16 @@ class CTVAM(nn.Module):
         grid = config.image_size // config.backbone_patch_size
         pos = ACTSinusoidalPositionEmbedding2d(d // 2)(torch.zeros(1, d, grid, grid))  # (1, d, g, g)
         self.register_buffer("patch_pos_embed", pos.flatten(2).transpose(1, 2)[0], persistent=False)  # (P, d)
+        # Keypoints (spatial soft-argmax, as Diffusion Policy reads its ResNet): per view and tapped layer,
+        # K expected (x, y) positions over the patch grid, as tokens of the dense stream. They hand the
+        # decoder where things are as numbers instead of leaving it to find them by attention.
+        self.keypoints = SpatialSoftmax((d, grid, grid), config.num_keypoints) if config.num_keypoints else None
+        self.keypoint_encoder = nn.Linear(2, d) if config.num_keypoints else None
+        self.keypoint_embed = nn.Parameter(torch.randn(2, config.num_keypoints, d) * 0.02) if config.num_keypoints else None
+        n_views = len(set(config.camera_keys))
+        self.perception = (
+            PerceptionHead(d, n_views * config.n_obs_steps * grid * grid, aux_target_dim) if aux_target_dim else None
+        )
         self.fusion = WristQueryFusion(d, config.n_heads, config.dim_feedforward, config.n_fusion_blocks, config.dropout)
         self.obs_step_embed = nn.Parameter(torch.zeros(config.n_obs_steps, d))
         self.state_encoder = nn.Sequential(nn.Linear(state_dim, d), nn.GELU(), nn.Linear(d, d))  # phi_s
@@ -87,6 +126,10 @@ class CTVAM(nn.Module):
 
     def encode(self, obs: Observation) -> list[dict[str, KV]]:
         """Everything that does not depend on (A_tau, tau): per decoder layer, the K/V of aq, dense, task."""
+        return self._encode(obs)[0]
+
+    def _encode(self, obs: Observation) -> tuple[list[dict[str, KV]], Tensor | None]:
+        """encode(), and the perception head's prediction (B, d_t) when the model has one."""
         b, t = obs.state.shape[:2]
         two_views = obs.wrist is not None
         images = torch.cat([obs.primary, obs.wrist], dim=1) if two_views else obs.primary
@@ -94,6 +137,10 @@ class CTVAM(nn.Module):
         prefix, patch_tokens = tokens.split([self.num_prefix_tokens, tokens.shape[-2] - self.num_prefix_tokens], dim=-2)
         tokens = torch.cat([prefix, patch_tokens + self.patch_pos_embed], dim=-2)
         n_layers, n_tok, d = tokens.shape[1:]
+        keypoints = self._keypoint_tokens(patch_tokens, b, t) if self.keypoints is not None else None
+        perceived, perceived_token = None, None
+        if self.perception is not None:  # the deepest tapped layer's patches of every view and frame
+            perceived, perceived_token = self.perception(patch_tokens[:, -1].reshape(b, -1, d))
         tokens = tokens.view(b, -1, t, n_layers, n_tok, d)
         primary, wrist = (tokens[:, 0], tokens[:, 1]) if two_views else (tokens[:, 0], tokens[:, 0])
         fused = self.fusion(wrist.flatten(0, 2), primary.flatten(0, 2)).view(b, t, n_layers, n_tok, d)
@@ -102,12 +149,22 @@ class CTVAM(nn.Module):
         proprio = self.state_encoder(obs.state) + self.obs_step_embed  # S: (B, T, d)
         task = self.task_embed(obs.task_id)[:, None]  # r: (B, 1, d)
         queries = self.action_queries[None]  # (1, N_q, d), shared by the batch
-        return [
-            layer.attn.memory_kv(
-                {"aq": queries, "dense": torch.cat([dense_visual[:, i], proprio], dim=1), "task": task}
-            )
-            for i, layer in enumerate(self.layers)
-        ]
+        memories = []
+        for i, layer in enumerate(self.layers):
+            dense = [dense_visual[:, i], proprio] + ([] if keypoints is None else [keypoints[:, i]])
+            dense += [] if perceived_token is None else [perceived_token]
+            memories.append(layer.attn.memory_kv({"aq": queries, "dense": torch.cat(dense, dim=1), "task": task}))
+        return memories, perceived
+
+    def _keypoint_tokens(self, patch_tokens: Tensor, b: int, t: int) -> Tensor:
+        """(B*V*T, L, P, d) projected patch tokens -> (B, L, V*T*K, d) keypoint tokens."""
+        n, n_layers, p, d = patch_tokens.shape
+        grid = int(math.isqrt(p))
+        maps = patch_tokens.flatten(0, 1).transpose(1, 2).reshape(n * n_layers, d, grid, grid)
+        xy = self.keypoints(maps).view(b, -1, t, n_layers, self.config.num_keypoints, 2)  # (B, V, T, L, K, 2)
+        views = xy.shape[1]
+        kp = self.keypoint_encoder(xy) + self.keypoint_embed[:views, None, None] + self.obs_step_embed[:, None, None]
+        return kp.permute(0, 3, 1, 2, 4, 5).flatten(2, 4)
 
     def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
         """v_theta(A_tau, tau, C): (B, H, d_a), (B,) -> (B, H, d_a)."""
@@ -118,15 +175,29 @@ class CTVAM(nn.Module):
         v = self.head(self.head_norm(x).flatten(1))
         return v.view(-1, self.config.chunk_size, self.action_dim)
 
-    def loss(self, obs: Observation, actions: Tensor, action_is_pad: Tensor | None, reduction: str = "mean") -> Tensor:
-        """Rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss), padding masked if configured."""
+    def loss(
+        self,
+        obs: Observation,
+        actions: Tensor,
+        action_is_pad: Tensor | None,
+        reduction: str = "mean",
+        aux_target: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss), padding masked if
+        configured; plus aux_loss_weight x the perception head's MSE to aux_target (B, d_t) when it has one.
+        Returns (loss, the perception MSE or None)."""
         noise = uniform_noise(actions.shape, device=actions.device, dtype=actions.dtype)
         tau = sample_flow_time(actions.shape[0], self.config.tau_min, self.config.tau_max, device=actions.device)
-        pred = self.velocity(interpolate(noise, actions, tau), tau, self.encode(obs))
+        memory, perceived = self._encode(obs)
+        pred = self.velocity(interpolate(noise, actions, tau), tau, memory)
         mask = torch.ones_like(actions, dtype=torch.bool)
         if action_is_pad is not None and self.config.do_mask_loss_for_padding:
             mask = mask & ~action_is_pad[..., None]
-        return masked_mse(pred, velocity_target(noise, actions), mask, reduction)
+        loss = masked_mse(pred, velocity_target(noise, actions), mask, reduction)
+        if perceived is None:
+            return loss, None
+        aux = masked_mse(perceived, aux_target, torch.ones_like(aux_target, dtype=torch.bool), reduction)
+        return loss + self.config.aux_loss_weight * aux, aux
 
     def sample(self, obs: Observation, noise: Tensor | None = None, overlap: Overlap | None = None) -> Tensor:
         """Euler sampling of a normalised chunk (B, H, d_a); the memory K/V is computed once for all steps."""

@@ -11,6 +11,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
+from lerobot_ctvam.augment import random_shift
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.flow import Overlap
 from lerobot_ctvam.model import CTVAM, Observation
@@ -38,7 +39,14 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.wrist_key = None if wrist_key == self.primary_key else wrist_key
         self.state_dim = config.robot_state_feature.shape[0]
         self.action_dim = config.action_feature.shape[0]
-        self.model = CTVAM(config, self.state_dim, self.action_dim, load_pretrained_backbone=not _LOADING_CHECKPOINT.get())
+        aux_dim = config.input_features[config.aux_target_key].shape[0] if config.aux_target_key else 0
+        self.model = CTVAM(
+            config,
+            self.state_dim,
+            self.action_dim,
+            load_pretrained_backbone=not _LOADING_CHECKPOINT.get(),
+            aux_target_dim=aux_dim,
+        )
         self.reset()
 
     @classmethod
@@ -151,14 +159,28 @@ class CTVAMPolicy(PreTrainedPolicy):
         self._check_inputs(batch, with_time)
         if not with_time:  # LeRobot drops the T axis when n_obs_steps == 1
             batch = {**batch, **{k: batch[k][:, None] for k in self._history_keys}}
+        if self.training:
+            cameras = [k for k in (self.primary_key, self.wrist_key) if k is not None]
+            batch = {**batch, **{k: random_shift(batch[k], self.config.image_random_shift) for k in cameras}}
         obs = self._observation(batch)
         actions = batch[ACTION]
         if actions.shape[1:] != (self.config.chunk_size, self.action_dim):
             raise ValueError(
                 f"'{ACTION}' has shape {tuple(actions.shape)}; expected (B, {self.config.chunk_size}, {self.action_dim})."
             )
-        loss = self.model.loss(obs, actions, batch.get("action_is_pad"), reduction=reduction)
+        aux_target = None
+        if self.config.aux_target_key:
+            if self.config.aux_target_key not in batch:
+                raise KeyError(
+                    f"aux_target_key '{self.config.aux_target_key}' is not in the training batch; record it "
+                    "(ctvam-record --positions=true) or unset --policy.aux_target_key."
+                )
+            aux_target = batch[self.config.aux_target_key]
+            aux_target = aux_target[:, -1] if aux_target.dim() == 3 else aux_target  # the newest frame's
+        loss, aux = self.model.loss(obs, actions, batch.get("action_is_pad"), reduction=reduction, aux_target=aux_target)
         info = {"loss": loss.detach().mean().item(), **self.model.gate_values()}
+        if aux is not None:
+            info["aux_mse"] = aux.detach().mean().item()
         return loss, info
 
     # ----- inference ----------------------------------------------------------------------------

@@ -19,7 +19,7 @@ import numpy as np
 from lerobot.configs import parser
 from lerobot.datasets import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME
+from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_ENV_STATE
 from tqdm import tqdm
 
 from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig
@@ -41,6 +41,15 @@ class RecordConfig:
     seed: int = 0
     # Replace a non-empty root instead of refusing to write there.
     overwrite: bool = False
+    # Cameras as AV1 video (small files) or as lossless PNG frames. The codec blurs exactly the small,
+    # sharp things a policy must find (block and target edges), and decoding video costs the trainer a core.
+    video: bool = False
+    # Also store the block and goal positions (observation.environment_state) for training-only targets;
+    # the env never observes them, so a policy that takes them as input cannot be evaluated.
+    positions: bool = False
+    # DART: std of Gaussian noise on the executed motion (dx, dy, dz; 1.0 = 5 cm per step), while the
+    # recorded action stays the expert's, so demonstrations show how to return to the expert's path.
+    action_noise: float = 0.0
     # Give up on a task after this many episode attempts per kept episode.
     max_attempts_per_episode: int = 3
 
@@ -54,6 +63,8 @@ class RecordConfig:
         unknown = sorted(set(self.episodes) - set(parse_tasks(self.tasks)))
         if unknown:
             raise ValueError(f"--episodes names {unknown}, which are not among the recorded tasks {self.tasks}.")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise is a standard deviation and cannot be negative, got {self.action_noise}.")
         if any(n < 1 for n in self.episodes.values()):
             raise ValueError(f"Every per-task episode count must be at least 1, got {self.episodes}.")
         for task in parse_tasks(self.tasks):
@@ -99,10 +110,10 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
     dataset = LeRobotDataset.create(
         repo_id=cfg.repo_id,
         fps=env_cfg.fps,
-        features=env_cfg.dataset_features(),
+        features=env_cfg.dataset_features(video=cfg.video, positions=cfg.positions),
         root=root,
         robot_type="fetch",
-        use_videos=True,
+        use_videos=cfg.video,
     )
     progress = tqdm(total=sum(cfg.episodes_for(t) for t in tasks), desc="recording episodes", unit="ep")
     try:
@@ -116,12 +127,14 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
                         raise RuntimeError(
                             f"The {task} expert succeeded in only {kept} of {kept + dropped} episodes."
                         )
-                    steps, success = run_expert_episode(env, seed=cfg.seed + kept + dropped)
+                    steps, success = run_expert_episode(env, seed=cfg.seed + kept + dropped, action_noise=cfg.action_noise)
                     if not success:
                         dropped += 1
                         continue
-                    for observation, action in steps:
+                    for observation, action, state in steps:
                         frame = observation_to_frame(observation, env_cfg)
+                        if cfg.positions:
+                            frame[OBS_ENV_STATE] = state.positions
                         dataset.add_frame({**frame, ACTION: action, "task": env.task_description})
                     # In-process encoding: for a few 96 px frames, starting LeRobot's per-episode process
                     # pool costs more than the encoding itself (100 reach episodes: 22 s instead of 32 s).

@@ -16,7 +16,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 import lerobot_ctvam  # noqa: F401  (registers --env.type=fetch)
 from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig
 from lerobot_ctvam.envs.fetch import MAX_IMAGE_SIZE, FetchEnv
-from lerobot_ctvam.envs.fetch_experts import run_expert_episode
+from lerobot_ctvam.envs.fetch_experts import PushExpert, run_expert_episode
 
 SIZE = 32
 EXTERNAL, GRIPPER = "observation.images.external", "observation.images.gripper"
@@ -141,7 +141,7 @@ def test_expert_solves_a_few_seeds(task):
         env.close()
     assert all(success for _, success in results)
     for steps, _ in results:
-        actions = np.stack([action for _, action in steps])
+        actions = np.stack([action for _, action, _ in steps])
         assert actions.dtype == np.float32 and np.abs(actions).max() <= 1.0
 
 
@@ -174,3 +174,45 @@ def test_lerobot_eval_reports_each_task_with_videos(tmp_path):
     for path in info["overall"]["video_paths"]:
         assert Path(path).is_file()
     assert len(info["overall"]["video_paths"]) == 2
+
+
+def test_reset_never_starts_solved_and_a_seed_still_names_one_start():
+    """gymnasium-robotics puts the push block inside the goal region for about one seed in seven;
+    those starts are drawn again from the seeded generator, so success counts only real pushes."""
+    env = FetchEnv("push", SIZE, SIZE, SIZE, SIZE)
+    try:
+        raw_solved = []
+        for seed in range(40):
+            obs, _ = env._sim.reset(seed=seed)
+            if env._sim._is_success(obs["achieved_goal"], obs["desired_goal"]):
+                raw_solved.append(seed)
+        assert raw_solved, "seeds 0..39 hold no solved Fetch start; pick a wider range"
+        for seed in range(40):
+            _, info = env.reset(seed=seed)
+            start = env.sim_state()
+            assert np.linalg.norm(start.object_pos - start.goal) >= env._sim.distance_threshold
+            assert (info["resampled_starts"] > 0) == (seed in raw_solved)
+        env.reset(seed=raw_solved[0])
+        first = env.sim_state()
+        env.reset(seed=raw_solved[0])
+        again = env.sim_state()
+        np.testing.assert_array_equal(first.object_pos, again.object_pos)
+        np.testing.assert_array_equal(first.goal, again.goal)
+    finally:
+        env.close()
+
+
+def test_dart_noise_moves_the_episode_but_labels_stay_the_experts():
+    env = FetchEnv("push", 8, 8, 8, 8)
+    try:
+        clean, _ = run_expert_episode(env, seed=3)
+        noisy, _ = run_expert_episode(env, seed=3, action_noise=0.15)
+        again, _ = run_expert_episode(env, seed=3, action_noise=0.15)
+    finally:
+        env.close()
+    grips = lambda steps: np.stack([state.grip_pos for _, _, state in steps])  # noqa: E731
+    assert len(noisy) != len(clean) or np.abs(grips(noisy) - grips(clean)).max() > 1e-3  # noise was executed
+    np.testing.assert_array_equal(grips(noisy), grips(again))  # seeded by the episode seed
+    expert = PushExpert()
+    for _, action, state in noisy:  # every label is what the expert does in the state it was recorded in
+        np.testing.assert_array_equal(action, expert(state))

@@ -2,6 +2,8 @@
 
 import pytest
 import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import OBS_ENV_STATE
 from transformers import DINOv3ViTModel
 
 from conftest import tiny_batch, tiny_config
@@ -57,10 +59,19 @@ def test_cached_and_uncached_sampling_agree():
     torch.testing.assert_close(cached, uncached)
 
 
-@pytest.mark.parametrize("attention", ["tars", "shared_softmax", "plain"])
-def test_gradients_reach_every_trainable_part(attention):
+@pytest.mark.parametrize(
+    "switches",
+    [
+        {"attention": "tars"},
+        {"attention": "shared_softmax"},
+        {"attention": "plain"},
+        {"backbone_conv_stem": True},
+        {"num_keypoints": 4, "n_obs_steps": 2},
+    ],
+)
+def test_gradients_reach_every_trainable_part(switches):
     torch.manual_seed(0)
-    policy = CTVAMPolicy(tiny_config(attention=attention))
+    policy = CTVAMPolicy(tiny_config(**switches))
     loss, _ = policy(tiny_batch(policy.config))
     loss.backward()
     no_grad = [n for n, p in policy.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
@@ -140,3 +151,56 @@ def test_paper_preset_has_68m_parameters():
     counts = count_parameters(CTVAMPolicy(libero_shaped_config("paper")))
     assert abs(counts["total"] - 68e6) <= 0.05 * 68e6
     assert abs(counts["backbone (DINOv3 ViT)"] - 28.7e6) < 0.1e6  # DINOv3 ViT-S+/16
+
+
+def test_conv_stem_keeps_the_token_grid_of_the_patchify():
+    images = torch.randn(2, 3, 32, 32)
+    patchify, stem = (CTVAMPolicy(tiny_config(backbone_conv_stem=on)).model.backbone for on in (False, True))
+    assert isinstance(patchify.vit.embeddings.patch_embeddings, torch.nn.Conv2d)
+    assert not isinstance(stem.vit.embeddings.patch_embeddings, torch.nn.Conv2d)
+    assert stem(images).shape == patchify(images).shape  # (N, L, 1 + R + (32 / 8)^2, d_b)
+
+
+def test_conv_stem_with_pretrained_weights_is_refused():
+    with pytest.raises(ValueError, match="backbone_conv_stem"):
+        tiny_config(backbone_conv_stem=True, vision_backbone="facebook/dinov3-vits16plus-pretrain-lvd1689m")
+
+
+def test_keypoints_join_the_dense_stream_as_tokens_per_view_frame_and_layer():
+    torch.manual_seed(0)
+    plain = CTVAMPolicy(tiny_config(n_obs_steps=2)).model
+    with_kp = CTVAMPolicy(tiny_config(n_obs_steps=2, num_keypoints=5)).model
+    batch = tiny_batch(with_kp.config, batch_size=2)
+    obs = CTVAMPolicy(with_kp.config)._observation(batch)
+    (k_plain, _), (k_kp, _) = plain.encode(obs)[0]["dense"], with_kp.encode(obs)[0]["dense"]
+    assert k_kp.shape[-2] - k_plain.shape[-2] == 2 * 2 * 5  # 2 views x 2 frames x 5 keypoints
+
+
+def aux_config(**overrides):
+    config = tiny_config(aux_target_key=OBS_ENV_STATE, **overrides)
+    config.input_features[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (6,))
+    return config
+
+
+def test_perception_head_learns_its_target_and_runs_without_it():
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(aux_config())
+    batch = tiny_batch(policy.config, batch_size=8)
+    batch[OBS_ENV_STATE] = torch.randn(8, 6)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    first = policy(batch)[1]["aux_mse"]
+    for _ in range(60):
+        loss, info = policy(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert info["aux_mse"] < 0.2 * first
+    del batch[OBS_ENV_STATE]  # at run time only pixels, state and task go in
+    with pytest.raises(KeyError, match="aux_target_key"):
+        policy.train()(batch)
+    assert policy.eval().select_action(batch).shape == (8, 4)
+
+
+def test_aux_target_must_be_a_dataset_vector():
+    with pytest.raises(ValueError, match="aux_target_key"):
+        CTVAMPolicy(tiny_config(aux_target_key=OBS_ENV_STATE))

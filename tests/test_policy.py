@@ -177,7 +177,14 @@ def test_loading_by_repo_id_from_hub_cache_offline(trained, tmp_path, monkeypatc
 
 @pytest.mark.parametrize(
     "switches",
-    [{"attention": "plain"}, {"attention": "shared_softmax"}, {"learnable_action_queries": False}, {"num_action_queries": 4}],
+    [
+        {"attention": "plain"},
+        {"attention": "shared_softmax"},
+        {"learnable_action_queries": False},
+        {"num_action_queries": 4},
+        {"backbone_conv_stem": True},
+        {"num_keypoints": 4},
+    ],
 )
 def test_every_ablation_round_trips_through_a_checkpoint(switches, tmp_path):
     torch.manual_seed(0)

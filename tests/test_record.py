@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_ctvam.envs.fetch import TASKS, FetchEnv
 from lerobot_ctvam.record import RecordConfig, observation_to_frame, record
@@ -40,7 +40,7 @@ def episode_arrays(dataset: LeRobotDataset, key: str) -> np.ndarray:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> tuple[RecordConfig, Path]:
     root = tmp_path_factory.mktemp("rec") / "fetch_mt"
-    cfg = make_config(root, "--tasks=reach,push,pick_and_place", "--episodes_per_task=2", "--seed=7")
+    cfg = make_config(root, "--tasks=reach,push,pick_and_place", "--episodes_per_task=2", "--seed=7", "--positions=true")
     record(cfg)
     return cfg, root
 
@@ -49,7 +49,8 @@ def test_dataset_loads_with_both_views_state_action_and_tasks(recorded):
     cfg, root = recorded
     dataset = LeRobotDataset(cfg.repo_id, root=root)
     assert dataset.meta.total_episodes == 6 and dataset.fps == 25
-    assert set(dataset.meta.video_keys) == {EXTERNAL, GRIPPER}
+    assert set(dataset.meta.camera_keys) == {EXTERNAL, GRIPPER} and dataset.meta.video_keys == []  # PNG frames
+    assert dataset.features[OBS_ENV_STATE]["shape"] == (6,)
     assert dataset.features[OBS_STATE]["dtype"] == "float32" and dataset.features[OBS_STATE]["shape"] == (10,)
     assert dataset.features[ACTION]["dtype"] == "float32" and dataset.features[ACTION]["shape"] == (4,)
     assert set(dataset.meta.tasks.index) == {TASKS[t].description for t in ("reach", "push", "pick_and_place")}
@@ -61,7 +62,7 @@ def test_dataset_loads_with_both_views_state_action_and_tasks(recorded):
 
 
 def test_recorded_frames_match_the_live_env(recorded):
-    """Replay episode 0 (push, first seed) in a live env: same state, same images up to video compression."""
+    """Replay episode 0 (push, first seed) in a live env: the same state, block and goal, and images."""
     cfg, root = recorded
     dataset = LeRobotDataset(cfg.repo_id, root=root)
     episodes = dataset.meta.episodes
@@ -75,9 +76,10 @@ def test_recorded_frames_match_the_live_env(recorded):
             recorded_frame = dataset[start + step]
             live = observation_to_frame(observation, cfg.env)
             np.testing.assert_allclose(recorded_frame[OBS_STATE].numpy(), live[OBS_STATE], atol=1e-6)
-            for key in (EXTERNAL, GRIPPER):
+            np.testing.assert_allclose(recorded_frame[OBS_ENV_STATE].numpy(), env.sim_state().positions, atol=1e-6)
+            for key in (EXTERNAL, GRIPPER):  # PNG frames are lossless
                 live_image = torch.from_numpy(live[key]).permute(2, 0, 1).float() / 255
-                assert (recorded_frame[key] - live_image).abs().mean() < 0.03, (step, key)
+                torch.testing.assert_close(recorded_frame[key], live_image, atol=1e-6, rtol=0, msg=f"{step} {key}")
             observation, *_ = env.step(recorded_frame[ACTION].numpy())
     finally:
         env.close()
@@ -90,6 +92,14 @@ def test_same_seed_gives_the_same_dataset(recorded, tmp_path):
     first, second = LeRobotDataset(cfg.repo_id, root=root), LeRobotDataset(cfg.repo_id, root=again)
     for key in (OBS_STATE, ACTION, "episode_index", "task_index"):
         np.testing.assert_array_equal(episode_arrays(first, key), episode_arrays(second, key))
+
+
+def test_video_option_stores_the_cameras_as_video(tmp_path):
+    root = tmp_path / "video"
+    record(make_config(root, "--tasks=reach", "--episodes_per_task=1", "--video=true"))
+    dataset = LeRobotDataset("local/fetch_mt", root=root)
+    assert set(dataset.meta.video_keys) == {EXTERNAL, GRIPPER} and OBS_ENV_STATE not in dataset.features
+    assert dataset[0][EXTERNAL].shape == (3, SIZE, SIZE)
 
 
 def test_refuses_non_empty_directory_unless_overwrite(tmp_path):
@@ -111,6 +121,7 @@ def test_refuses_non_empty_directory_unless_overwrite(tmp_path):
         (["--episodes_per_task=0"], "episodes_per_task"),
         (["--tasks=reach", "--episodes={push: 3}"], "not among the recorded tasks"),
         (["--tasks=reach", "--episodes={reach: 0}"], "at least 1"),
+        (["--action_noise=-0.1"], "cannot be negative"),
     ],
 )
 def test_bad_arguments_raise_value_error(tmp_path, args, message):

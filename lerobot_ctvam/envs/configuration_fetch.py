@@ -7,10 +7,11 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_ctvam.envs.fetch import (
     ACTION_NAMES,
+    POSITION_NAMES,
     CAMERAS,
     EPISODE_LENGTH,
     FPS,
@@ -80,14 +81,22 @@ class FetchEnvConfig(EnvConfig):
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         return create_fetch_envs(self.task, n_envs, use_async_envs, **self.gym_kwargs)
 
-    def dataset_features(self) -> dict[str, dict]:
-        """``LeRobotDataset.create`` features under the policy-side keys this env's observations map to."""
+    def dataset_features(self, video: bool = True, positions: bool = False) -> dict[str, dict]:
+        """``LeRobotDataset.create`` features under the policy-side keys this env's observations map to.
+
+        video: cameras stored as AV1 video (small files) or as lossless PNG frames ("image").
+        positions: also the simulator's block and goal positions as ``observation.environment_state``
+            (LeRobot's key for privileged sim state). The env never observes them: they are for
+            training-only targets (CT-VAM's ``--policy.aux_target_key``), not for policy inputs.
+        """
         features = {}
         for env_key, feature in self.features.items():
             key = self.features_map[env_key]
             if feature.type is FeatureType.VISUAL:
-                features[key] = {"dtype": "video", "shape": feature.shape, "names": ["height", "width", "channels"]}
+                features[key] = {"dtype": "video" if video else "image", "shape": feature.shape, "names": ["height", "width", "channels"]}
             else:
                 names = ACTION_NAMES if key == ACTION else STATE_NAMES
                 features[key] = {"dtype": "float32", "shape": feature.shape, "names": names}
+        if positions:
+            features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(POSITION_NAMES),), "names": POSITION_NAMES}
         return features

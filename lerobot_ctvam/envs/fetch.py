@@ -43,13 +43,18 @@ CAMERAS = {"external": "external_camera_0", "gripper": "gripper_camera_rgb"}
 # Camera poses relative to the grip site at reset (metres, world frame), as (eye, look-at) offsets.
 # Wrist view: 15 cm behind and 6 cm above the fingertips, looking 6 cm ahead of and 3 cm below them.
 WRIST_VIEW = (np.array([-0.15, 0.0, 0.06]), np.array([0.06, 0.0, -0.03]))
-# External view: 80 cm to the robot's left and 50 cm above the gripper, looking at the workspace (the
-# cube of +-15 cm around the gripper that reach goals and objects are drawn from). From the side the arm
-# seldom hides a goal; Fetch's own camera faces the robot, and the arm hides goals behind the gripper.
-EXTERNAL_VIEW = (np.array([0.0, 0.8, 0.5]), np.array([0.0, 0.0, -0.05]))
+# External view: 55 cm to the robot's left and 50 cm above the gripper, looking at the workspace (the
+# cube of +-15 cm around the gripper that reach goals and objects are drawn from) with a 42 degree field
+# of view (Fetch's camera: 43.3 degrees from 95 cm), so the workspace fills the image: the red target
+# covers 1.75x the pixels it did from 80 cm. From the side the arm seldom hides a goal; Fetch's own
+# camera faces the robot, and the arm hides goals behind the gripper.
+EXTERNAL_VIEW = (np.array([0.0, 0.55, 0.5]), np.array([0.0, 0.0, 0.0]))
+EXTERNAL_FOVY = 42.0
 # The offscreen framebuffer is sized to the largest requested image; software EGL here fails to
 # allocate one between 8192 and 16384 px, so we refuse anything above this well-tested bound.
 MAX_IMAGE_SIZE = 2048
+# Solved starts drawn again in a row before reset gives up (each has probability below 0.2).
+MAX_START_RESAMPLES = 100
 STATE_NAMES = [
     "grip_x", "grip_y", "grip_z",
     "finger_r", "finger_l",
@@ -57,6 +62,8 @@ STATE_NAMES = [
     "finger_r_vel", "finger_l_vel",
 ]  # fmt: skip
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
+# SimState.positions: block centre and goal (metres, world frame); the block is zeros for reach.
+POSITION_NAMES = ["block_x", "block_y", "block_z", "goal_x", "goal_y", "goal_z"]
 
 
 def parse_tasks(task: str | Sequence[str]) -> list[str]:
@@ -87,6 +94,12 @@ class SimState:
     grip_pos: np.ndarray  # (3,) gripper site position, metres
     object_pos: np.ndarray | None  # (3,) block/puck centre; None for reach
     goal: np.ndarray  # (3,) target position
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(6,) float32 [block, goal] as named by POSITION_NAMES (block zeros when there is none)."""
+        block = self.object_pos if self.object_pos is not None else np.zeros(3)
+        return np.concatenate([block, self.goal]).astype(np.float32)
 
 
 class FetchEnv(gym.Env):
@@ -142,13 +155,30 @@ class FetchEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(len(ACTION_NAMES),), dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Fetch's reset, except that a start which already satisfies ``is_success`` is drawn again.
+
+        gymnasium-robotics samples the block and the goal independently, so about one push or
+        pick_and_place start in seven has the block inside the 5 cm goal region: an episode that
+        counts as solved before the policy acts. The rule: after ``reset(seed=seed)``, while the start
+        is solved, reset again without a seed, i.e. from the same seeded generator, so a seed still
+        names one start. ``info["resampled_starts"]`` says how many starts were drawn again.
+        """
         super().reset(seed=seed)
         self._goal_obs, _ = self._sim.reset(seed=seed)
+        resampled = 0
+        while self._start_is_solved():
+            if resampled == MAX_START_RESAMPLES:
+                raise RuntimeError(f"{self.task}: {resampled} starts in a row were already solved (seed {seed}).")
+            self._goal_obs, _ = self._sim.reset()
+            resampled += 1
         # Moves the red target site onto the freshly sampled goal (gymnasium-robotics does this only
         # when its own renderer runs); the goal is fixed for the episode, so once per reset suffices.
         self._sim._render_callback()
         self._steps = 0
-        return self._observe(), {"is_success": False, "task": self.task}
+        return self._observe(), {"is_success": False, "task": self.task, "resampled_starts": resampled}
+
+    def _start_is_solved(self) -> bool:
+        return bool(self._sim._is_success(self._goal_obs["achieved_goal"], self._goal_obs["desired_goal"]))
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float32)
@@ -197,6 +227,7 @@ def _mount_cameras(sim) -> None:
     and as Fetch holds the gripper's orientation fixed, offsets taken in the world frame stay valid.
     """
     grip = sim.data.site("robot0:grip").xpos
+    sim.model.cam_fovy[sim.model.camera(CAMERAS["external"]).id] = EXTERNAL_FOVY
     for view, (eye_offset, look_offset) in (("gripper", WRIST_VIEW), ("external", EXTERNAL_VIEW)):
         _look_at(sim, CAMERAS[view], eye=grip + eye_offset, target=grip + look_offset)
 

@@ -97,27 +97,42 @@ def make_expert(task: str):
     return EXPERTS[task]()
 
 
-def run_expert_episode(env: FetchEnv, seed: int) -> tuple[list[tuple[dict, np.ndarray]], bool]:
-    """Roll the task's expert out from ``env.reset(seed=seed)``: ``([(observation, action), ...], success)``."""
+def run_expert_episode(
+    env: FetchEnv, seed: int, action_noise: float = 0.0
+) -> tuple[list[tuple[dict, np.ndarray, SimState]], bool]:
+    """Roll the task's expert out from ``env.reset(seed=seed)``: ``([(observation, action, sim state), ...], success)``.
+
+    action_noise: std of Gaussian noise added to the executed motion (dx, dy, dz), seeded by ``seed``,
+    while the returned actions stay the expert's own (DART, Laskey et al. 2017): the demonstrations then
+    visit the states just off the expert's path and show how to come back from them, which is where a
+    cloned policy drifts to in closed loop.
+    """
     expert = make_expert(env.task)
     expert.reset()
+    rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     steps = []
     while True:
-        action = expert(env.sim_state())
-        steps.append((obs, action))
-        obs, _, terminated, truncated, info = env.step(action)
+        state = env.sim_state()
+        action = expert(state)
+        steps.append((obs, action, state))
+        executed = action.copy()
+        if action_noise > 0:
+            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
+        obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             return steps, bool(info["is_success"])
 
 
-def measure(tasks: list[str], seeds: int, image_size: int = 32) -> dict[str, float]:
+def measure(tasks: list[str], seeds: int, image_size: int = 32, action_noise: float = 0.0) -> dict[str, float]:
     """Expert success rate per task over seeds ``0..seeds-1``."""
     rates = {}
     for task in tasks:
         env = FetchEnv(task, image_size, image_size, image_size, image_size)
         try:
-            wins = [run_expert_episode(env, seed)[1] for seed in tqdm(range(seeds), desc=task, leave=False)]
+            wins = [
+                run_expert_episode(env, seed, action_noise)[1] for seed in tqdm(range(seeds), desc=task, leave=False)
+            ]
         finally:
             env.close()
         rates[task] = float(np.mean(wins))
@@ -129,8 +144,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default="reach,push,pick_and_place", help="comma-separated Fetch tasks")
     parser.add_argument("--seeds", type=int, default=100, help="episodes per task, seeded 0..seeds-1")
+    parser.add_argument("--action_noise", type=float, default=0.0, help="std of the executed-motion noise (DART)")
     args = parser.parse_args()
-    measure(parse_tasks(args.tasks), args.seeds)
+    measure(parse_tasks(args.tasks), args.seeds, action_noise=args.action_noise)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,21 @@
+"""Success rates with their uncertainty: the Wilson score interval of a binomial proportion."""
+
+import math
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% (z = 1.96) confidence interval of a success rate from n episodes; sound at 0 and n successes."""
+    if n <= 0:
+        raise ValueError(f"A success rate needs at least one episode, got n={n}.")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, {n}], got {successes}.")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def format_success(successes: int, n: int) -> str:
+    """'42.0% [29.4, 55.8] (21/50)': the rate, its 95% interval and the counts."""
+    low, high = wilson_interval(successes, n)
+    return f"{100 * successes / n:.1f}% [{100 * low:.1f}, {100 * high:.1f}] ({successes}/{n})"
