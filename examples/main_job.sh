@@ -6,9 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-6000}"          # 19-22 minutes on two CPU cores
-EPISODES="${CTVAM_EPISODES:-50}"      # expert demonstrations per task (reach: 16x, its episodes are short)
-EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-20}"
+STEPS="${CTVAM_STEPS:-6000}"          # about 17 minutes on two CPU cores
+EPISODES="${CTVAM_EPISODES:-200}"     # expert demonstrations per task (reach: 4x, its episodes are short)
+EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
 
 bash examples/setup_venv.sh
 BIN="${CTVAM_VENV:-$HOME/.venvs/ctvam}/bin"
@@ -17,16 +17,20 @@ rm -rf "$OUT/train" "$OUT/eval"
 mkdir -p "$OUT"
 start=$SECONDS
 
-echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((16 * EPISODES))) -> $OUT/data"
-"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((16 * EPISODES))}" \
-    --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true
+echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((4 * EPISODES))) -> $OUT/data"
+# PNG frames (no codec blur on the block's edges) and the block and goal positions as a training-only target.
+"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((4 * EPISODES))}" \
+    --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true
 
 echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
-# One torch thread: the data-loader worker needs the other core to decode the videos (89 vs 75 samples/s).
+# One torch thread: the data-loader worker decodes the frames on the other core.
+# aux_target_key: the encoder also learns to predict the block and goal positions (sim-only data; the
+# policy itself runs on pixels, state and task). A checkpoint every quarter for the learning curve.
 OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     --policy.optimizer_lr=3e-4 --policy.optimizer_lr_backbone=3e-4 \
+    --policy.aux_target_key=observation.environment_state \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
-    --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$STEPS" \
+    --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \
     --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" \
     | { grep --line-buffered -oE "step:[0-9.]+[KM]? .*loss:[0-9.]+|End of training" || true; }
 
