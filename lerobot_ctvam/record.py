@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import datasets
 import draccus
 import numpy as np
 from lerobot.configs import parser
@@ -104,6 +105,7 @@ def _prepare_root(root: Path, overwrite: bool) -> None:
 
 def record(cfg: RecordConfig) -> LeRobotDataset:
     env_cfg: FetchEnvConfig = cfg.env
+    datasets.disable_progress_bars()  # LeRobot writes each PNG episode through datasets.map: one bar per episode
     tasks = parse_tasks(cfg.tasks)
     root = cfg.dataset_root
     _prepare_root(root, cfg.overwrite)
