@@ -69,6 +69,29 @@ class PerceptionHead(nn.Module):
         return prediction, self.token(prediction)[:, None]
 
 
+class KeypointTokens(nn.Module):
+    """Spatial soft-argmax keypoints (Diffusion Policy's readout of its ResNet) as dense-stream tokens.
+
+    Per view, frame and tapped layer, K expected (x, y) positions over the patch grid: they hand the
+    decoder where things are as numbers instead of leaving it to find them by attention.
+    """
+
+    def __init__(self, dim: int, grid: int, num_keypoints: int, n_views: int):
+        super().__init__()
+        self.grid = grid
+        self.soft_argmax = SpatialSoftmax((dim, grid, grid), num_keypoints)
+        self.encoder = nn.Linear(2, dim)
+        self.embed = nn.Parameter(torch.randn(n_views, num_keypoints, dim) * 0.02)  # which view, which keypoint
+
+    def forward(self, patch_tokens: Tensor, b: int, t: int, step_embed: Tensor) -> Tensor:
+        """(B*V*T, L, P, d) projected patch tokens, (T, d) frame embedding -> (B, L, V*T*K, d) tokens."""
+        n, n_layers, _, d = patch_tokens.shape
+        maps = patch_tokens.flatten(0, 1).transpose(1, 2).reshape(n * n_layers, d, self.grid, self.grid)
+        xy = self.soft_argmax(maps).view(b, -1, t, n_layers, self.embed.shape[1], 2)  # (B, V, T, L, K, 2)
+        tokens = self.encoder(xy) + self.embed[:, None, None] + step_embed[:, None, None]
+        return tokens.permute(0, 3, 1, 2, 4, 5).flatten(2, 4)
+
+
 class CTVAM(nn.Module):
     def __init__(
         self,
@@ -90,13 +113,8 @@ class CTVAM(nn.Module):
         grid = config.image_size // config.backbone_patch_size
         pos = ACTSinusoidalPositionEmbedding2d(d // 2)(torch.zeros(1, d, grid, grid))  # (1, d, g, g)
         self.register_buffer("patch_pos_embed", pos.flatten(2).transpose(1, 2)[0], persistent=False)  # (P, d)
-        # Keypoints (spatial soft-argmax, as Diffusion Policy reads its ResNet): per view and tapped layer,
-        # K expected (x, y) positions over the patch grid, as tokens of the dense stream. They hand the
-        # decoder where things are as numbers instead of leaving it to find them by attention.
-        self.keypoints = SpatialSoftmax((d, grid, grid), config.num_keypoints) if config.num_keypoints else None
-        self.keypoint_encoder = nn.Linear(2, d) if config.num_keypoints else None
-        self.keypoint_embed = nn.Parameter(torch.randn(2, config.num_keypoints, d) * 0.02) if config.num_keypoints else None
         n_views = len(set(config.camera_keys))
+        self.keypoints = KeypointTokens(d, grid, config.num_keypoints, n_views) if config.num_keypoints else None
         self.perception = (
             PerceptionHead(d, n_views * config.n_obs_steps * grid * grid, aux_target_dim) if aux_target_dim else None
         )
@@ -137,7 +155,7 @@ class CTVAM(nn.Module):
         prefix, patch_tokens = tokens.split([self.num_prefix_tokens, tokens.shape[-2] - self.num_prefix_tokens], dim=-2)
         tokens = torch.cat([prefix, patch_tokens + self.patch_pos_embed], dim=-2)
         n_layers, n_tok, d = tokens.shape[1:]
-        keypoints = self._keypoint_tokens(patch_tokens, b, t) if self.keypoints is not None else None
+        keypoints = None if self.keypoints is None else self.keypoints(patch_tokens, b, t, self.obs_step_embed)
         perceived, perceived_token = None, None
         if self.perception is not None:  # the deepest tapped layer's patches of every view and frame
             perceived, perceived_token = self.perception(patch_tokens[:, -1].reshape(b, -1, d))
@@ -155,16 +173,6 @@ class CTVAM(nn.Module):
             dense += [] if perceived_token is None else [perceived_token]
             memories.append(layer.attn.memory_kv({"aq": queries, "dense": torch.cat(dense, dim=1), "task": task}))
         return memories, perceived
-
-    def _keypoint_tokens(self, patch_tokens: Tensor, b: int, t: int) -> Tensor:
-        """(B*V*T, L, P, d) projected patch tokens -> (B, L, V*T*K, d) keypoint tokens."""
-        n, n_layers, p, d = patch_tokens.shape
-        grid = int(math.isqrt(p))
-        maps = patch_tokens.flatten(0, 1).transpose(1, 2).reshape(n * n_layers, d, grid, grid)
-        xy = self.keypoints(maps).view(b, -1, t, n_layers, self.config.num_keypoints, 2)  # (B, V, T, L, K, 2)
-        views = xy.shape[1]
-        kp = self.keypoint_encoder(xy) + self.keypoint_embed[:views, None, None] + self.obs_step_embed[:, None, None]
-        return kp.permute(0, 3, 1, 2, 4, 5).flatten(2, 4)
 
     def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
         """v_theta(A_tau, tau, C): (B, H, d_a), (B,) -> (B, H, d_a)."""

@@ -1,10 +1,15 @@
 """ctvam-bench's equal-budget entries, its tables and its docs sections (the runs themselves are benchmarks)."""
 
+import argparse
+import json
+import os
+from datetime import datetime
+
 import draccus
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
 
-from lerobot_ctvam import bench
+from lerobot_ctvam import bench, learning_curve
 from lerobot_ctvam.bench_budget import ABLATIONS, POLICIES, Budget, table
 from lerobot_ctvam.bench_plots import plot_latency, plot_success
 
@@ -47,3 +52,28 @@ def test_write_section_replaces_only_its_own_markers(tmp_path, monkeypatch):
     assert "old b" in text and "text" in text
     bench.write_section("c", "ctvam-bench c", "| c |")  # absent markers: appended
     assert doc.read_text().rstrip().endswith("<!-- /bench:c -->")
+
+
+def test_learning_curve_reads_checkpoints_in_step_order_and_times_them_from_the_log(tmp_path):
+    log = tmp_path / "train.log"
+    log.write_text("banner\nINFO 2026-12-15 21:47:13 ot_train.py:165 Creating dataset\n")
+    start = datetime(2026, 12, 15, 21, 47, 13).timestamp()
+    for step, minutes, wins in ((3000, 6.5, 2), (1500, 3.0, 1)):  # written out of order on purpose
+        model = tmp_path / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        model.mkdir(parents=True)
+        (model / "model.safetensors").write_bytes(b"")
+        os.utime(model / "model.safetensors", (start + 60 * minutes,) * 2)
+        evaluated = tmp_path / "curve" / f"step_{step:06d}"  # already evaluated: the curve reuses it
+        evaluated.mkdir(parents=True)
+        episodes = [{"success": i < wins} for i in range(4)]
+        (evaluated / "eval_async_info.json").write_text(json.dumps({"per_episode": {"push": {"fci": episodes}}}))
+    args = argparse.Namespace(
+        train_dir=str(tmp_path / "train"), train_log=str(log), tasks="push", n_episodes=4, seed=0,
+        control_period_s=0.04, overlap=4, title="t", output_dir=str(tmp_path / "curve"),
+    )
+    table = learning_curve.evaluate_curve(args).splitlines()
+    assert table[2] == "| 1500 | 3.0 | 25.0% [4.6, 69.9] (1/4) |"
+    assert table[3] == "| 3000 | 6.5 | 50.0% [15.0, 85.0] (2/4) |"
+    assert (tmp_path / "curve" / "learning_curve.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="No timestamped line"):
+        learning_curve.training_start(tmp_path / "curve" / "step_001500" / "eval_async_info.json")
