@@ -39,6 +39,7 @@ def checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
 
 def evaluate_curve(args) -> str:
     out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
     start = training_start(Path(args.train_log))
     bin_dir = Path(sys.executable).parent
     tasks = args.tasks.split(",")

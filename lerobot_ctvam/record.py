@@ -116,6 +116,9 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
         root=root,
         robot_type="fetch",
         use_videos=cfg.video,
+        # The recorder decodes no video; naming PyAV skips LeRobot's torchcodec probe and its page of
+        # warnings on machines where torchcodec's FFmpeg libraries are missing.
+        video_backend="pyav",
     )
     progress = tqdm(total=sum(cfg.episodes_for(t) for t in tasks), desc="recording episodes", unit="ep")
     try:
