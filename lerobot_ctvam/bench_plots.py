@@ -7,6 +7,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from lerobot_ctvam.stats import wilson_interval
+
 IMG_DIR = Path(__file__).resolve().parent.parent / "docs" / "img"
 
 
@@ -52,8 +54,6 @@ def plot_curve(points: list[dict], tasks: list[str], path: Path, title: str) -> 
     """Success % (Wilson 95% bars) against training minutes, one line per task.
 
     points: ``{"minutes", "wins": {task: successes}, "n": episodes}`` per checkpoint."""
-    from lerobot_ctvam.stats import wilson_interval
-
     fig, ax = plt.subplots(figsize=(6, 3.6))
     minutes = [p["minutes"] for p in points]
     for task in tasks:

@@ -165,16 +165,16 @@ def summarize(episodes: list[EpisodeResult], control_period_s: float) -> dict:
     switch = np.concatenate([e.switch_jumps for e in episodes])
     inside = np.concatenate([e.inside_jumps for e in episodes])
     n_success = sum(e.success for e in episodes)
+    ci_low, ci_high = wilson_interval(n_success, len(episodes))
 
     def stats(x: np.ndarray, reduce) -> float | None:
         return float(reduce(x)) if len(x) else None
 
     return {
         "n_episodes": len(episodes),
-        "pc_success": 100.0 * float(np.mean([e.success for e in episodes])),
-        **dict(
-            zip(("pc_success_ci_low", "pc_success_ci_high"), (100.0 * x for x in wilson_interval(n_success, len(episodes))))
-        ),
+        "pc_success": 100.0 * n_success / len(episodes),
+        "pc_success_ci_low": 100.0 * ci_low,
+        "pc_success_ci_high": 100.0 * ci_high,
         "n_actions": float(n_actions.mean()),
         "T_s": float(duration.mean()),
         "stall_s": float(stall.mean()),
