@@ -11,20 +11,43 @@ from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 logger = logging.getLogger(__name__)
 
 
+# DINOv3's self-supervised recipe shifts, jitters and rescales the RoPE coordinates at random in
+# training; a policy that must locate things from one fixed camera learns faster without that, so every
+# CT-VAM backbone (random or pretrained, frozen or not) has them off, in training and after reloading.
+NO_ROPE_AUGMENTATION = dict(pos_embed_shift=None, pos_embed_jitter=None, pos_embed_rescale=None)
+
+
 def dinov3_config_from(config: CTVAMConfig) -> DINOv3ViTConfig:
+    """The backbone's transformers config: the one a pretrained backbone came with (saved in the
+    checkpoint as ``backbone_config``), else the preset's architecture."""
+    if config.backbone_config is not None:
+        return DINOv3ViTConfig(**{**config.backbone_config, **NO_ROPE_AUGMENTATION})
     return DINOv3ViTConfig(
         hidden_size=config.backbone_hidden_size,
         num_hidden_layers=config.backbone_num_layers,
         num_attention_heads=config.backbone_num_heads,
         intermediate_size=config.backbone_intermediate_size,
         use_gated_mlp=config.backbone_gated_mlp,
+        hidden_act=config.backbone_hidden_act,
         patch_size=config.backbone_patch_size,
         num_register_tokens=config.backbone_num_registers,
         image_size=config.image_size,
-        # DINOv3's self-supervised recipe rescales the RoPE coordinates at random in training; a policy
-        # that must locate things from one fixed camera learns faster without that jitter.
-        pos_embed_rescale=None,
+        **NO_ROPE_AUGMENTATION,
     )
+
+
+def architecture_of(vit_config: DINOv3ViTConfig) -> dict:
+    """Every architecture field of a transformers DINOv3 config (its own dataclass fields), JSON-ready."""
+    fields = [name for name in DINOv3ViTConfig.__annotations__ if not name.startswith("_")]
+    return {name: getattr(vit_config, name) for name in fields}
+
+
+def load_pretrained_dinov3(name_or_path: str) -> DINOv3ViTModel:
+    """A transformers DINOv3 from a hub id or local path, with the RoPE augmentation off."""
+    vit_config = DINOv3ViTConfig.from_pretrained(name_or_path)
+    for key, value in NO_ROPE_AUGMENTATION.items():
+        setattr(vit_config, key, value)
+    return DINOv3ViTModel.from_pretrained(name_or_path, config=vit_config)
 
 
 def prime_factors(n: int) -> list[int]:
@@ -69,12 +92,15 @@ class ConvStem(nn.Module):
 
 
 def record_backbone_architecture(config: CTVAMConfig, vit_config: DINOv3ViTConfig) -> None:
-    """Write a loaded backbone's architecture into the CT-VAM config so the checkpoint can rebuild it offline."""
+    """Write a loaded backbone's whole transformers config into the CT-VAM config, so the checkpoint
+    rebuilds exactly that architecture offline; the size fields follow it."""
+    config.backbone_config = architecture_of(vit_config)
     config.backbone_hidden_size = vit_config.hidden_size
     config.backbone_num_layers = vit_config.num_hidden_layers
     config.backbone_num_heads = vit_config.num_attention_heads
     config.backbone_intermediate_size = vit_config.intermediate_size
     config.backbone_gated_mlp = vit_config.use_gated_mlp
+    config.backbone_hidden_act = vit_config.hidden_act
     config.backbone_patch_size = vit_config.patch_size
     config.backbone_num_registers = vit_config.num_register_tokens
 
@@ -85,15 +111,17 @@ class DINOv3Taps(nn.Module):
     def __init__(self, config: CTVAMConfig, load_pretrained: bool):
         super().__init__()
         if load_pretrained and config.vision_backbone is not None:
-            self.vit = DINOv3ViTModel.from_pretrained(config.vision_backbone)
+            self.vit = load_pretrained_dinov3(config.vision_backbone)
             record_backbone_architecture(config, self.vit.config)
         else:
             self.vit = DINOv3ViTModel(dinov3_config_from(config))
         if config.backbone_conv_stem:
             self.vit.embeddings.patch_embeddings = ConvStem(config.backbone_hidden_size, config.backbone_patch_size)
-        if max(config.visual_layers) > config.backbone_num_layers:
+        depth = self.vit.config.num_hidden_layers
+        if max(config.visual_layers) > depth:
             raise ValueError(
-                f"visual_layers {config.visual_layers} exceed the backbone depth {config.backbone_num_layers}."
+                f"visual_layers {config.visual_layers} exceed the depth of the backbone "
+                f"({config.vision_backbone or 'random'}: {depth} layers)."
             )
         self.layers = list(config.visual_layers)
         self.frozen = config.backbone_frozen

@@ -5,6 +5,7 @@ chosen ``preset`` ("paper" or "small"), so ``--policy.preset=small --policy.dim_
 small preset but overrides its width.
 """
 
+import logging
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -13,6 +14,8 @@ from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
+
+logger = logging.getLogger(__name__)
 
 # LIBERO's camera keys (lerobot/envs/libero.py): agentview is the primary view, the wrist camera is image2.
 LIBERO_PRIMARY_KEY = "observation.images.image"
@@ -29,6 +32,7 @@ PRESETS: dict[str, dict] = {
         backbone_num_heads=6,
         backbone_intermediate_size=1536,
         backbone_gated_mlp=True,
+        backbone_hidden_act="silu",
         backbone_patch_size=16,
         backbone_num_registers=4,
         backbone_conv_stem=False,
@@ -48,6 +52,7 @@ PRESETS: dict[str, dict] = {
         backbone_num_heads=3,
         backbone_intermediate_size=384,
         backbone_gated_mlp=False,
+        backbone_hidden_act="gelu",
         backbone_patch_size=12,
         backbone_num_registers=4,
         backbone_conv_stem=False,
@@ -82,7 +87,10 @@ class CTVAMConfig(PreTrainedConfig):
         freeze_backbone: None freezes a pretrained backbone and trains a random one. True with a random
             backbone is refused (a frozen random backbone is a silent failure).
         image_size: square input resolution of the backbone (the processor resizes to it).
-        backbone_*: DINOv3 architecture (hidden size, depth, heads, FFN size, SwiGLU, patch, registers).
+        backbone_*: DINOv3 architecture (hidden size, depth, heads, FFN size, SwiGLU, activation, patch,
+            registers) of a random backbone; the paper preset's is ViT-S+/16's.
+        backbone_config: the whole transformers DINOv3 config of a pretrained backbone, written when its
+            weights are loaded so that the checkpoint rebuilds exactly that architecture. Not set by hand.
         backbone_conv_stem: replace the ViT's patchify by a stack of strided 3x3 convolutions (same token
             grid), for backbones trained from scratch; refused with pretrained weights.
         visual_layers: 1-based backbone layers tapped as visual memories, one per decoder layer, so the
@@ -147,9 +155,11 @@ class CTVAMConfig(PreTrainedConfig):
     backbone_num_heads: int | None = None
     backbone_intermediate_size: int | None = None
     backbone_gated_mlp: bool | None = None
+    backbone_hidden_act: str | None = None
     backbone_patch_size: int | None = None
     backbone_num_registers: int | None = None
     backbone_conv_stem: bool | None = None
+    backbone_config: dict | None = None
     visual_layers: list[int] | None = None
 
     # Fusion and decoder
@@ -206,10 +216,12 @@ class CTVAMConfig(PreTrainedConfig):
                 f"image_size ({self.image_size}) must be a multiple of backbone_patch_size "
                 f"({self.backbone_patch_size})."
             )
-        bad_layers = [i for i in self.visual_layers if not 1 <= i <= self.backbone_num_layers]
+        # A pretrained backbone's depth is known once it is loaded (the backbone checks it then).
+        depth = self.backbone_num_layers if self.vision_backbone is None or self.backbone_config else None
+        bad_layers = [i for i in self.visual_layers if i < 1 or (depth is not None and i > depth)]
         if not self.visual_layers or bad_layers:
             raise ValueError(
-                f"visual_layers must be a non-empty list of backbone layers in 1..{self.backbone_num_layers}, "
+                f"visual_layers must be a non-empty list of backbone layers in 1..{depth or 'depth'}, "
                 f"got {self.visual_layers}."
             )
         if not 0 <= self.image_random_shift < self.image_size // 2:
@@ -264,10 +276,12 @@ class CTVAMConfig(PreTrainedConfig):
         if len(keys) == 1:
             return keys[0], keys[0]
         if len(keys) > 2:
+            if self.primary_image_key and self.wrist_image_key:
+                return self.primary_image_key, self.wrist_image_key
             raise ValueError(
                 f"CT-VAM fuses exactly one primary and one wrist view, got {len(keys)} cameras: {keys}. "
-                "Drop the extra cameras from the dataset features (e.g. with --rename_map to a subset) "
-                "or train one policy per camera pair."
+                "Choose the two with --policy.primary_image_key=<key> and --policy.wrist_image_key=<key>; "
+                "the other cameras are then ignored."
             )
         if LIBERO_PRIMARY_KEY in keys and LIBERO_WRIST_KEY in keys and not (self.primary_image_key or self.wrist_image_key):
             return LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
@@ -288,7 +302,10 @@ class CTVAMConfig(PreTrainedConfig):
         return primary, wrist
 
     def validate_features(self) -> None:
-        self.camera_keys  # noqa: B018 - raises a clear error for a bad camera set-up
+        used = self.camera_keys  # raises a clear error for a bad camera set-up
+        ignored = [k for k in self.image_features if k not in used]
+        if ignored:
+            logger.info("CT-VAM uses the cameras %s (primary) and %s (wrist); ignores %s.", *used, ignored)
         if self.robot_state_feature is None:
             raise ValueError(f"CT-VAM needs the proprioceptive state '{OBS_STATE}' among the input features.")
         if self.action_feature is None:

@@ -1,8 +1,10 @@
 """CTVAMPolicy: LeRobot glue (batches, action queue, checkpoints) over the `CTVAM` network."""
 
 import contextlib
+import json
 from collections import deque
 from contextvars import ContextVar
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -13,6 +15,7 @@ from torch import Tensor
 
 from lerobot_ctvam.augment import random_shift
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest_of, fingerprint_of
 from lerobot_ctvam.flow import Overlap
 from lerobot_ctvam.model import CTVAM, Observation
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
@@ -47,6 +50,10 @@ class CTVAMPolicy(PreTrainedPolicy):
             load_pretrained_backbone=not _LOADING_CHECKPOINT.get(),
             aux_target_dim=aux_dim,
         )
+        self.fingerprint = fingerprint_of(config)
+        # Travels with the weights, so a config.json edited after training (e.g. tasks reordered) is caught.
+        digest = torch.tensor(list(digest_of(self.fingerprint)), dtype=torch.uint8)
+        self.register_buffer("fingerprint_digest", digest)
         self.reset()
 
     @classmethod
@@ -62,6 +69,14 @@ class CTVAMPolicy(PreTrainedPolicy):
         """Load weights, refusing a checkpoint whose tensors do not match this architecture."""
         state = load_file(model_file, device=str(map_location) if map_location else "cpu")
         expected = model.state_dict()
+        trained_for = state.setdefault("fingerprint_digest", expected["fingerprint_digest"])  # older checkpoints have none
+        if not torch.equal(trained_for, expected["fingerprint_digest"]):
+            raise ValueError(
+                f"The CT-VAM weights {model_file} were trained for another task vocabulary or feature shapes than "
+                f"its config.json describes (tasks in id order: {model.config.tasks}; features: "
+                f"{model.fingerprint['features']}). Was config.json edited, or copied from another checkpoint?"
+            )
+        model.check_saved_preprocessor(Path(model_file).parent / "policy_preprocessor.json")
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
         mismatched = [
@@ -76,6 +91,17 @@ class CTVAMPolicy(PreTrainedPolicy):
             )
         model.load_state_dict(state, strict=True)
         return model
+
+    def check_saved_preprocessor(self, path: Path) -> None:
+        """Refuse a checkpoint folder whose preprocessor was built for another policy."""
+        if not path.is_file():
+            return
+        steps = json.loads(path.read_text()).get("steps", [])
+        for step in steps:
+            if step.get("registry_name") == "ctvam_task_id":
+                config = step.get("config", {})
+                found = config.get("fingerprint") or {"tasks": config.get("tasks", []), "features": self.fingerprint["features"]}
+                check_fingerprint(self.fingerprint, found, f"The preprocessor {path}")
 
     def generate_model_card(self, *args, **kwargs):
         """LeRobot's card, plus what a reader needs to run a plugin policy: the install line and the tasks."""
@@ -139,6 +165,8 @@ class CTVAMPolicy(PreTrainedPolicy):
             )
         if not torch.isfinite(state).all():
             raise ValueError(f"'{OBS_STATE}' contains NaN or inf.")
+        if OBS_FINGERPRINT in batch:
+            check_fingerprint(self.fingerprint, batch[OBS_FINGERPRINT], "The preprocessor that made this batch")
         task_id = batch[OBS_TASK_ID]
         if ((task_id < 0) | (task_id >= len(self.config.tasks))).any():
             raise ValueError(f"Task ids {task_id.tolist()} out of range for the {len(self.config.tasks)} known tasks.")
@@ -204,7 +232,14 @@ class CTVAMPolicy(PreTrainedPolicy):
 
     def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, overlap: Overlap | None) -> Tensor:
         with self._autocast():
-            return self.model.sample(self._observation(stacked), noise=noise, overlap=overlap).float()
+            chunk = self.model.sample(self._observation(stacked), noise=noise, overlap=overlap).float()
+        if not torch.isfinite(chunk).all():
+            raise ValueError(
+                f"CT-VAM's actions came out NaN or inf: the normalised '{OBS_STATE}' reaches "
+                f"|x| = {stacked[OBS_STATE].abs().max().item():.3g} (about 1-5 on the training data). Check the "
+                "state's units and order against the dataset this checkpoint was trained on."
+            )
+        return chunk
 
     @torch.no_grad()
     def predict_action_chunk(

@@ -66,30 +66,33 @@ def tiny_batch(config: CTVAMConfig, batch_size: int = 3, seed: int = 0) -> dict[
     return batch
 
 
-def write_dataset(root, repo_id="local/tiny", episodes=6, frames=12, image=48, seed=0) -> LeRobotDataset:
-    """Two cameras, state, action, three task strings; smooth random motion so the data is learnable."""
+def write_dataset(
+    root,
+    repo_id="local/tiny",
+    episodes=6,
+    frames=12,
+    image=48,
+    seed=0,
+    cameras=(PRIMARY, WRIST),
+    state_dim=STATE_DIM,
+    action_dim=ACTION_DIM,
+    tasks=TASKS,
+) -> LeRobotDataset:
+    """Cameras, state, action, task strings; smooth random motion so the data is learnable."""
     rng = np.random.default_rng(seed)
-    features = {
-        PRIMARY: {"dtype": "image", "shape": (image, image, 3), "names": ["height", "width", "channels"]},
-        WRIST: {"dtype": "image", "shape": (image, image, 3), "names": ["height", "width", "channels"]},
-        OBS_STATE: {"dtype": "float32", "shape": (STATE_DIM,), "names": [f"s{i}" for i in range(STATE_DIM)]},
-        ACTION: {"dtype": "float32", "shape": (ACTION_DIM,), "names": [f"a{i}" for i in range(ACTION_DIM)]},
-    }
+    features = {key: {"dtype": "image", "shape": (image, image, 3), "names": ["height", "width", "channels"]} for key in cameras}
+    features[OBS_STATE] = {"dtype": "float32", "shape": (state_dim,), "names": [f"s{i}" for i in range(state_dim)]}
+    features[ACTION] = {"dtype": "float32", "shape": (action_dim,), "names": [f"a{i}" for i in range(action_dim)]}
     ds = LeRobotDataset.create(repo_id, fps=25, features=features, root=root, use_videos=False)
+    moved = min(state_dim, action_dim)
     for ep in range(episodes):
-        task = TASKS[ep % len(TASKS)]
-        state = rng.uniform(-1, 1, STATE_DIM).astype(np.float32)
+        task = tasks[ep % len(tasks)]
+        state = rng.uniform(-1, 1, state_dim).astype(np.float32)
         for _ in range(frames):
-            action = np.tanh(state[:ACTION_DIM] + rng.normal(0, 0.1, ACTION_DIM)).astype(np.float32)
-            frame = {
-                PRIMARY: rng.integers(0, 255, (image, image, 3), dtype=np.uint8),
-                WRIST: rng.integers(0, 255, (image, image, 3), dtype=np.uint8),
-                OBS_STATE: state.copy(),
-                ACTION: action,
-                "task": task,
-            }
-            ds.add_frame(frame)
-            state[:ACTION_DIM] += 0.1 * action
+            action = np.tanh(np.resize(state, action_dim) + rng.normal(0, 0.1, action_dim)).astype(np.float32)
+            frame = {key: rng.integers(0, 255, (image, image, 3), dtype=np.uint8) for key in cameras}
+            ds.add_frame({**frame, OBS_STATE: state.copy(), ACTION: action, "task": task})
+            state[:moved] += 0.1 * action[:moved]
         ds.save_episode()
     ds.finalize()
     return ds

@@ -82,6 +82,7 @@ def test_select_action_gives_finite_actions_of_the_dataset_shape(trained):
         (lambda b: b.__setitem__(OBS_STATE, torch.zeros(3, STATE_DIM + 1)), "'observation.state' has shape"),
         (lambda b: b.__setitem__(OBS_TASK_ID, torch.tensor([0, 1, 7])), "out of range"),
         (lambda b: b.pop(OBS_TASK_ID), "CT-VAM preprocessor"),
+        (lambda b: b.__setitem__(OBS_STATE, torch.full((3, STATE_DIM), 3e38)), r"NaN or inf: .*\|x\| = 3e\+38"),
     ],
 )
 def test_bad_inputs_give_clear_errors(corrupt, error):
@@ -264,3 +265,35 @@ def test_bf16_autocast_sampling_is_close_to_fp32():
     bf16 = policy.predict_action_chunk(batch, noise=noise)
     assert bf16.dtype == torch.float32 and torch.isfinite(bf16).all()
     assert (bf16 - fp32).abs().max() < 0.1
+
+
+def test_processors_of_another_checkpoint_are_refused(tmp_path):
+    """Another task order permutes the one-hot ids, another action dim rescales the actions: both refused."""
+    policy = CTVAMPolicy(tiny_config())
+    batch = {PRIMARY: torch.rand(2, 3, IMAGE, IMAGE), WRIST: torch.rand(2, 3, IMAGE, IMAGE), OBS_STATE: torch.randn(2, STATE_DIM)}
+    batch["task"] = TASKS[:2]
+    reordered, _ = make_pre_post_processors(tiny_config(tasks=TASKS[::-1]))
+    with pytest.raises(ValueError, match=r"does not belong to this CT-VAM policy: .*task vocabulary"):
+        policy.select_action(reordered(dict(batch)))
+    other_action = tiny_config()
+    other_action.output_features = {ACTION: PolicyFeature(FeatureType.ACTION, (7,))}
+    wider, _ = make_pre_post_processors(other_action)
+    with pytest.raises(ValueError, match=r"feature shapes \(action: \[7\] vs \[4\]"):
+        policy.select_action(wider(dict(batch)))
+    own, _ = make_pre_post_processors(policy.config)
+    assert policy.select_action(own(dict(batch))).shape == (2, 4)
+
+
+def test_checkpoint_with_edited_config_or_foreign_preprocessor_is_refused(tmp_path):
+    policy = CTVAMPolicy(tiny_config())
+    policy.save_pretrained(tmp_path)
+    make_pre_post_processors(policy.config)[0].save_pretrained(tmp_path)
+    CTVAMPolicy.from_pretrained(tmp_path)  # its own processors: fine
+    config = json.loads((tmp_path / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**config, "tasks": config["tasks"][::-1]}))
+    with pytest.raises(ValueError, match="trained for another task vocabulary"):
+        CTVAMPolicy.from_pretrained(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    make_pre_post_processors(tiny_config(tasks=TASKS[:2]))[0].save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match=r"policy_preprocessor.json does not belong"):
+        CTVAMPolicy.from_pretrained(tmp_path)
