@@ -216,3 +216,16 @@ def test_dart_noise_moves_the_episode_but_labels_stay_the_experts():
     expert = PushExpert()
     for _, action, state in noisy:  # every label is what the expert does in the state it was recorded in
         np.testing.assert_array_equal(action, expert(state))
+
+
+def test_importing_the_plugin_loads_no_simulator():
+    """LeRobot imports every installed plugin in every process: registering the env must stay light."""
+    script = (
+        "import os, sys; import lerobot_ctvam; "
+        "from lerobot.envs.configs import EnvConfig; EnvConfig.get_choice_class('fetch'); "
+        "print(sorted(m for m in ('mujoco', 'gymnasium_robotics') if m in sys.modules), os.environ.get('MUJOCO_GL'))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[] None" and proc.stderr == ""

@@ -9,15 +9,14 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from lerobot_ctvam.envs.fetch import (
+from lerobot_ctvam.envs.fetch_spec import (
     ACTION_NAMES,
-    POSITION_NAMES,
     CAMERAS,
     EPISODE_LENGTH,
     FPS,
+    POSITION_NAMES,
     STATE_NAMES,
     check_image_size,
-    create_fetch_envs,
     parse_tasks,
 )
 
@@ -79,6 +78,8 @@ class FetchEnvConfig(EnvConfig):
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        from lerobot_ctvam.envs.fetch import create_fetch_envs  # the simulator, only when envs are made
+
         return create_fetch_envs(self.task, n_envs, use_async_envs, **self.gym_kwargs)
 
     def dataset_features(self, video: bool = True, positions: bool = False) -> dict[str, dict]:

@@ -9,18 +9,38 @@ observation (the policy has to look); scripted experts read them through :meth:`
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import os
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
-import mujoco
-import numpy as np
-from gymnasium import spaces
-from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
-from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
-from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
-from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv
+from lerobot_ctvam.envs.fetch_spec import (  # noqa: F401  (re-exported for the sim's users)
+    ACTION_NAMES,
+    CAMERAS,
+    EPISODE_LENGTH,
+    FPS,
+    MAX_IMAGE_SIZE,
+    POSITION_NAMES,
+    STATE_NAMES,
+    TASK_DESCRIPTIONS,
+    check_image_size,
+    parse_tasks,
+)
+
+# The cameras render offscreen; on a headless Linux box only EGL can do that (GLFW needs a display).
+# This must run before mujoco is first imported; an explicit MUJOCO_GL always wins.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv  # noqa: E402
+from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv  # noqa: E402
+from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv  # noqa: E402
+from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -29,17 +49,16 @@ class FetchTask:
     description: str
 
 
-TASKS: dict[str, FetchTask] = {
-    "reach": FetchTask(MujocoFetchReachEnv, "reach the red target"),
-    "push": FetchTask(MujocoFetchPushEnv, "push the block to the red target"),
-    "pick_and_place": FetchTask(MujocoFetchPickAndPlaceEnv, "pick up the block and place it at the red target"),
-    "slide": FetchTask(MujocoFetchSlideEnv, "slide the puck to the red target"),
+ENV_CLASSES = {
+    "reach": MujocoFetchReachEnv,
+    "push": MujocoFetchPushEnv,
+    "pick_and_place": MujocoFetchPickAndPlaceEnv,
+    "slide": MujocoFetchSlideEnv,
 }
+TASKS: dict[str, FetchTask] = {name: FetchTask(ENV_CLASSES[name], TASK_DESCRIPTIONS[name]) for name in TASK_DESCRIPTIONS}
 
-FPS = 25  # Fetch's control rate: 20 substeps of 2 ms per step.
-EPISODE_LENGTH = 50  # Fetch's default max_episode_steps.
-# Camera names in gymnasium-robotics' Fetch XML (robot.xml), keyed by our view names.
-CAMERAS = {"external": "external_camera_0", "gripper": "gripper_camera_rgb"}
+# Solved starts drawn again in a row before reset gives up (each has probability below 0.2).
+MAX_START_RESAMPLES = 100
 # Camera poses relative to the grip site at reset (metres, world frame), as (eye, look-at) offsets.
 # Wrist view: 15 cm behind and 6 cm above the fingertips, looking 6 cm ahead of and 3 cm below them.
 WRIST_VIEW = (np.array([-0.15, 0.0, 0.06]), np.array([0.06, 0.0, -0.03]))
@@ -50,41 +69,6 @@ WRIST_VIEW = (np.array([-0.15, 0.0, 0.06]), np.array([0.06, 0.0, -0.03]))
 # camera faces the robot, and the arm hides goals behind the gripper.
 EXTERNAL_VIEW = (np.array([0.0, 0.55, 0.5]), np.array([0.0, 0.0, 0.0]))
 EXTERNAL_FOVY = 42.0
-# The offscreen framebuffer is sized to the largest requested image; software EGL here fails to
-# allocate one between 8192 and 16384 px, so we refuse anything above this well-tested bound.
-MAX_IMAGE_SIZE = 2048
-# Solved starts drawn again in a row before reset gives up (each has probability below 0.2).
-MAX_START_RESAMPLES = 100
-STATE_NAMES = [
-    "grip_x", "grip_y", "grip_z",
-    "finger_r", "finger_l",
-    "grip_vx", "grip_vy", "grip_vz",
-    "finger_r_vel", "finger_l_vel",
-]  # fmt: skip
-ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
-# SimState.positions: block centre and goal (metres, world frame); the block is zeros for reach.
-POSITION_NAMES = ["block_x", "block_y", "block_z", "goal_x", "goal_y", "goal_z"]
-
-
-def parse_tasks(task: str | Sequence[str]) -> list[str]:
-    """``"reach,push"`` -> ``["reach", "push"]``, rejecting names that are not Fetch tasks."""
-    names = [t.strip() for t in task.split(",")] if isinstance(task, str) else [t.strip() for t in task]
-    names = [t for t in names if t]
-    if not names:
-        raise ValueError(f"No Fetch task given; choose from {sorted(TASKS)}.")
-    unknown = [t for t in names if t not in TASKS]
-    if unknown:
-        raise ValueError(f"Unknown Fetch task(s) {unknown}; choose from {sorted(TASKS)}.")
-    return names
-
-
-def check_image_size(name: str, height: int, width: int) -> None:
-    for side, value in (("height", height), ("width", width)):
-        if not isinstance(value, int) or not 0 < value <= MAX_IMAGE_SIZE:
-            raise ValueError(
-                f"{name} {side}={value!r} cannot be rendered by the Fetch cameras: "
-                f"it must be an integer in [1, {MAX_IMAGE_SIZE}] (the offscreen framebuffer limit)."
-            )
 
 
 @dataclass(frozen=True)
