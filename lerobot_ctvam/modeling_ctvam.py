@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
-from safetensors.torch import load_file
+from safetensors import SafetensorError, safe_open
 from torch import Tensor
 
 from lerobot_ctvam.augment import random_shift
@@ -66,31 +66,36 @@ class CTVAMPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
-        """Load weights, refusing a checkpoint whose tensors do not match this architecture."""
-        state = load_file(model_file, device=str(map_location) if map_location else "cpu")
-        expected = model.state_dict()
-        trained_for = state.setdefault("fingerprint_digest", expected["fingerprint_digest"])  # older checkpoints have none
-        if not torch.equal(trained_for, expected["fingerprint_digest"]):
+        """Refuse weights that do not match this architecture or its config.json, with the names of what
+        differs; then load them through LeRobot's loader (its device resolution, its ``strict``)."""
+        path = Path(model_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"CT-VAM weights {path} are not a file (a safetensors file is expected there).")
+        try:
+            with safe_open(path, framework="pt") as weights:
+                shapes = {key: tuple(weights.get_slice(key).get_shape()) for key in weights.keys()}  # noqa: SIM118
+                trained_for = weights.get_tensor("fingerprint_digest") if "fingerprint_digest" in shapes else None
+        except (OSError, SafetensorError) as error:
+            raise ValueError(f"Cannot read the CT-VAM weights {path}: {error}") from error
+        expected = {key: tuple(value.shape) for key, value in model.state_dict().items()}
+        if trained_for is not None and not torch.equal(trained_for, model.fingerprint_digest.cpu()):
             raise ValueError(
-                f"The CT-VAM weights {model_file} were trained for another task vocabulary or feature shapes than "
+                f"The CT-VAM weights {path} were trained for another task vocabulary or feature shapes than "
                 f"its config.json describes (tasks in id order: {model.config.tasks}; features: "
                 f"{model.fingerprint['features']}). Was config.json edited, or copied from another checkpoint?"
             )
-        model.check_saved_preprocessor(Path(model_file).parent / "policy_preprocessor.json")
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
+        model.check_saved_preprocessor(path.parent / "policy_preprocessor.json")
+        missing = sorted(set(expected) - set(shapes) - {"fingerprint_digest"})  # older checkpoints have no digest
+        unexpected = sorted(set(shapes) - set(expected))
         mismatched = [
-            f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
-            for k in set(state) & set(expected)
-            if state[k].shape != expected[k].shape
+            f"{k}: checkpoint {shapes[k]} vs model {expected[k]}" for k in set(shapes) & set(expected) if shapes[k] != expected[k]
         ]
         if missing or unexpected or mismatched:
             raise ValueError(
-                f"Incompatible CT-VAM checkpoint {model_file}: missing {missing[:5]}, unexpected "
+                f"Incompatible CT-VAM checkpoint {path}: missing {missing[:5]}, unexpected "
                 f"{unexpected[:5]}, shape mismatches {sorted(mismatched)[:5]} (showing at most 5 each)."
             )
-        model.load_state_dict(state, strict=True)
-        return model
+        return super()._load_as_safetensor(model, model_file, map_location, strict)
 
     def check_saved_preprocessor(self, path: Path) -> None:
         """Refuse a checkpoint folder whose preprocessor was built for another policy."""

@@ -297,3 +297,31 @@ def test_checkpoint_with_edited_config_or_foreign_preprocessor_is_refused(tmp_pa
     make_pre_post_processors(tiny_config(tasks=TASKS[:2]))[0].save_pretrained(tmp_path)
     with pytest.raises(ValueError, match=r"policy_preprocessor.json does not belong"):
         CTVAMPolicy.from_pretrained(tmp_path)
+
+
+def test_weights_that_are_not_a_readable_file_are_named(tmp_path):
+    policy = CTVAMPolicy(tiny_config())
+    policy.save_pretrained(tmp_path)
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match=rf"Cannot read the CT-VAM weights {weights}"):
+        CTVAMPolicy.from_pretrained(tmp_path)
+    weights.unlink()
+    weights.mkdir()
+    with pytest.raises(FileNotFoundError, match=rf"CT-VAM weights {weights} are not a file"):
+        CTVAMPolicy.from_pretrained(tmp_path)
+
+
+def test_loading_goes_through_lerobots_device_resolution(tmp_path, monkeypatch):
+    """LeRobot's loader picks each rank's device; the CT-VAM checks must not bypass it."""
+    import lerobot.policies.pretrained as pretrained
+
+    asked = []
+    resolve = pretrained.resolve_safetensors_device
+    monkeypatch.setattr(pretrained, "resolve_safetensors_device", lambda device: asked.append(device) or resolve(device))
+    policy = CTVAMPolicy(tiny_config())
+    policy.save_pretrained(tmp_path)
+    loaded = CTVAMPolicy.from_pretrained(tmp_path)
+    assert asked == ["cpu"]
+    for a, b in zip(policy.state_dict().values(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
