@@ -9,12 +9,15 @@
 Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
 7-D action); success and ablations train on a recorded Fetch dataset (see bench_budget.py). All use
 random initial weights (no pretrained weight can be downloaded here). Each table is printed and
-written into docs/benchmarks.md between markers, with the command and the machine it ran on.
+written, with the command and the machine it ran on, to OUTPUT_DIR/<bench>/table.md (plots in its
+img/); ``--docs=docs/benchmarks.md`` also replaces the bench's section there (between markers) and
+copies the plots next to it.
 """
 
 import argparse
 import platform
 import re
+import shutil
 import statistics
 import sys
 import tempfile
@@ -35,12 +38,11 @@ from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from lerobot_ctvam import bench_budget, learning_curve
-from lerobot_ctvam.bench_plots import IMG_DIR, plot_latency, plot_success
+from lerobot_ctvam.bench_plots import plot_latency, plot_success
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.flow import euler_sample, uniform_noise
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 STATE_DIM, ACTION_DIM, N_TASKS = 8, 7, 10
 
 
@@ -167,7 +169,7 @@ LATENCY_ROWS = [
 ]
 
 
-def bench_latency(repeats: int) -> str:
+def bench_latency(repeats: int, img_dir: Path) -> str:
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     lines = [
         f"Matmul peak measured in the same run (2048 x 2048): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s.",
@@ -192,7 +194,7 @@ def bench_latency(repeats: int) -> str:
                 f"| {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% |"
             )
             bars.append((f"{name} ({image} px)", med * 1e3, p95(times) * 1e3))
-    plot_latency(bars, IMG_DIR / "latency.png", "Per-chunk inference latency, batch 1, CPU")
+    plot_latency(bars, img_dir / "latency.png", "Per-chunk inference latency, batch 1, CPU")
     lines += ["", "![Per-chunk latency](img/latency.png)"]
     return "\n".join(lines)
 
@@ -231,16 +233,35 @@ def machine() -> str:
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
 
 
-def write_section(name: str, command: str, table: str) -> None:
-    """Replace the section between `<!-- bench:name -->` markers in docs/benchmarks.md (created if absent)."""
-    block = f"<!-- bench:{name} -->\n```bash\n{command}\n```\n\nMachine: {machine()}.\n\n{table}\n<!-- /bench:{name} -->"
-    text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n"
+def section(name: str, command: str, table: str) -> str:
+    return f"<!-- bench:{name} -->\n```bash\n{command}\n```\n\nMachine: {machine()}.\n\n{table}\n<!-- /bench:{name} -->"
+
+
+def write_section(doc: Path, name: str, block: str) -> None:
+    """Replace the section between `<!-- bench:name -->` markers in ``doc`` (appended if absent)."""
+    text = doc.read_text() if doc.exists() else "# Benchmarks\n"
     pattern = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->", re.DOTALL)
     text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
-    DOCS.write_text(text)
+    doc.write_text(text)
 
 
-def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str) -> str:
+def publish(bench: str, command: str, table: str, out: Path, docs: Path | None) -> list[Path]:
+    """Write the table to out/table.md (its plots are in out/img); with ``docs``, also that doc's
+    section and the plots into the doc's img/. Returns the files written."""
+    block = section(bench, command, table)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(block + "\n")
+    written = [out / "table.md"]
+    if docs is not None:
+        write_section(docs, bench, block)
+        written.append(docs)
+        for plot in sorted((out / "img").glob("*.png")):
+            (docs.parent / "img").mkdir(parents=True, exist_ok=True)
+            written.append(Path(shutil.copy(plot, docs.parent / "img" / plot.name)))
+    return written
+
+
+def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str, img_dir: Path) -> str:
     budget = bench_budget.Budget(
         dataset_repo_id=args.dataset_repo_id, dataset_root=Path(args.dataset_root).resolve(), steps=args.steps,
         batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seed=args.seed,
@@ -253,7 +274,7 @@ def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str)
         bench_budget.train_and_eval(name, entry, budget, out, bin_dir)
         for name, entry in tqdm(chosen.items(), desc=args.bench, unit="run")
     ]
-    plot = IMG_DIR / f"{args.bench}.png"
+    plot = img_dir / f"{args.bench}.png"
     plot_success(rows, args.tasks.split(","), args.n_episodes, plot, title)
     return bench_budget.table(rows, budget) + f"\n\n![{title}](img/{plot.name})"
 
@@ -272,6 +293,10 @@ def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
     p.add_argument("--only", nargs="*", choices=sorted(entries), help="run a subset of the entries")
 
 
+def add_docs_arg(p) -> None:
+    p.add_argument("--docs", type=Path, help="also replace this bench's section in this markdown file (e.g. docs/benchmarks.md)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="bench", required=True)
@@ -280,6 +305,8 @@ def main() -> None:
     thr = sub.add_parser("train-throughput", help="training samples/s")
     thr.add_argument("--batch_size", type=int, default=8)
     thr.add_argument("--repeats", type=int, default=5)
+    for p in (lat, thr):
+        p.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/<bench>/table.md")
     add_budget_args(sub, "success", bench_budget.POLICIES, "Fetch success of CT-VAM, diffusion, ACT at one budget")
     add_budget_args(sub, "ablations", bench_budget.ABLATIONS, "CT-VAM ablations at one budget")
     curve = sub.add_parser("curve", help="async FCI success of every checkpoint of a run against training minutes")
@@ -292,23 +319,25 @@ def main() -> None:
     curve.add_argument("--overlap", type=int, default=4)
     curve.add_argument("--title", default="CT-VAM small on Fetch: async FCI success against training time")
     curve.add_argument("--output_dir", default="outputs/curve")
+    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"]):
+        add_docs_arg(p)
     args = parser.parse_args()
     if args.bench == "curve":
         print(learning_curve.evaluate_curve(args))
         print(f"\nplot: {Path(args.output_dir) / 'learning_curve.png'}")
         return
+    out = Path(args.output_dir) / args.bench
     if args.bench == "latency":
-        table = bench_latency(args.repeats)
+        table = bench_latency(args.repeats, out / "img")
     elif args.bench == "train-throughput":
         table = bench_train_throughput(args.batch_size, args.repeats)
     elif args.bench == "success":
-        table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget")
+        table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget", out / "img")
     else:
-        table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget")
-    command = "ctvam-bench " + " ".join(sys.argv[1:])
+        table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", out / "img")
     print(table)
-    write_section(args.bench, command, table)
-    print(f"\nwritten to {DOCS}")
+    written = publish(args.bench, "ctvam-bench " + " ".join(sys.argv[1:]), table, out, args.docs)
+    print("\nwritten: " + ", ".join(map(str, written)))
 
 
 if __name__ == "__main__":

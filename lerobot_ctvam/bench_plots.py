@@ -1,4 +1,4 @@
-"""Bar charts for docs/benchmarks.md: success per task and policy, latency per policy."""
+"""Plots of ctvam-bench: success per task and policy, latency per policy, learning curves."""
 
 from pathlib import Path
 
@@ -8,9 +8,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from lerobot_ctvam.stats import wilson_interval
-
-IMG_DIR = Path(__file__).resolve().parent.parent / "docs" / "img"
-
 
 def plot_success(rows: list[dict], tasks: list[str], n_episodes: int, path: Path, title: str) -> None:
     """Grouped bars: success % per task, one colour per row (``{"label", "success": {task: %}}``)."""

@@ -42,16 +42,28 @@ def test_table_reports_per_task_and_mean_success(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
 
 
-def test_write_section_replaces_only_its_own_markers(tmp_path, monkeypatch):
+def test_write_section_replaces_only_its_own_markers(tmp_path):
     doc = tmp_path / "benchmarks.md"
     doc.write_text("# B\n\n<!-- bench:a -->\nold a\n<!-- /bench:a -->\n\ntext\n\n<!-- bench:b -->\nold b\n<!-- /bench:b -->\n")
-    monkeypatch.setattr(bench, "DOCS", doc)
-    bench.write_section("a", "ctvam-bench a", "| new |")
+    bench.write_section(doc, "a", bench.section("a", "ctvam-bench a", "| new |"))
     text = doc.read_text()
     assert "old a" not in text and "| new |" in text and "ctvam-bench a" in text
     assert "old b" in text and "text" in text
-    bench.write_section("c", "ctvam-bench c", "| c |")  # absent markers: appended
+    bench.write_section(doc, "c", bench.section("c", "ctvam-bench c", "| c |"))  # absent markers: appended
     assert doc.read_text().rstrip().endswith("<!-- /bench:c -->")
+
+
+def test_tables_go_to_the_output_dir_and_docs_only_when_asked(tmp_path):
+    out = tmp_path / "outputs" / "latency"
+    plot_latency([("a", 10.0, 12.0)], out / "img" / "latency.png", "t")
+    table = "| a | 10 |\n\n![latency](img/latency.png)"
+    assert bench.publish("latency", "ctvam-bench latency", table, out, docs=None) == [out / "table.md"]
+    assert "| a | 10 |" in (out / "table.md").read_text() and (out / "img" / "latency.png").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["outputs"]  # nothing else written
+    doc = tmp_path / "docs" / "benchmarks.md"
+    doc.parent.mkdir()
+    bench.publish("latency", "ctvam-bench latency --docs=docs/benchmarks.md", table, out, docs=doc)
+    assert "<!-- bench:latency -->" in doc.read_text() and (doc.parent / "img" / "latency.png").is_file()
 
 
 def test_learning_curve_reads_checkpoints_in_step_order_and_times_them_from_the_log(tmp_path):
