@@ -297,7 +297,7 @@ def add_docs_arg(p) -> None:
     p.add_argument("--docs", type=Path, help="also replace this bench's section in this markdown file (e.g. docs/benchmarks.md)")
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="bench", required=True)
     lat = sub.add_parser("latency", help="per-chunk inference latency and FLOPs")
@@ -321,7 +321,11 @@ def main() -> None:
     curve.add_argument("--output_dir", default="outputs/curve")
     for p in (lat, thr, sub.choices["success"], sub.choices["ablations"]):
         add_docs_arg(p)
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     if args.bench == "curve":
         print(learning_curve.evaluate_curve(args))
         print(f"\nplot: {Path(args.output_dir) / 'learning_curve.png'}")

@@ -1,0 +1,61 @@
+"""Every `lerobot-train`, `lerobot-eval` and `ctvam-*` command in README.md and docs/ parses with the real
+CLI parsers (LeRobot's path-argument filtering, then draccus or argparse; nothing runs), so a documented
+command cannot rot."""
+
+import re
+import shlex
+from pathlib import Path
+
+import draccus
+import pytest
+from lerobot.configs.eval import EvalPipelineConfig
+from lerobot.configs.parser import filter_path_args
+from lerobot.configs.train import TrainPipelineConfig
+
+from lerobot_ctvam import bench
+from lerobot_ctvam.eval_async import AsyncEvalConfig
+from lerobot_ctvam.record import RecordConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = {
+    "lerobot-train": TrainPipelineConfig,
+    "lerobot-eval": EvalPipelineConfig,
+    "ctvam-record": RecordConfig,
+    "ctvam-eval-async": AsyncEvalConfig,
+}
+ARGPARSE = {"ctvam-bench": bench.build_parser}
+FENCE = re.compile(r"```(?:bash|sh|shell)\n(.*?)```", re.DOTALL)
+
+
+def documented_commands() -> list[tuple[str, list[str]]]:
+    commands = []
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for block in FENCE.findall(doc.read_text()):
+            for line in block.replace("\\\n", " ").splitlines():
+                words = shlex.split(line, comments=True)
+                while words and re.fullmatch(r"[A-Z_]+=\S*", words[0]):  # leading VAR=value assignments
+                    words.pop(0)
+                if words and words[0] in {*CONFIGS, *ARGPARSE}:
+                    commands.append((f"{doc.name}: {' '.join(words)[:90]}", words))
+    return commands
+
+
+COMMANDS = documented_commands()
+
+
+def test_the_docs_have_commands_of_every_kind():
+    assert {words[0] for _, words in COMMANDS} == {*CONFIGS, *ARGPARSE}
+
+
+@pytest.mark.parametrize("words", [w for _, w in COMMANDS], ids=[name for name, _ in COMMANDS])
+def test_documented_command_parses(words):
+    program, args = words[0], words[1:]
+    if program in ARGPARSE:
+        ARGPARSE[program]().parse_args(args)
+        return
+    config_class = CONFIGS[program]
+    if any(a.startswith("--config_path=") for a in args):  # a file an earlier documented run wrote: its
+        # required fields come from there, so stand them in; the command's own flags are still checked
+        args = [a for a in args if not a.startswith("--config_path=")] + ["--dataset.repo_id=from/config_path"]
+    args = filter_path_args(config_class.__get_path_fields__(), args) if hasattr(config_class, "__get_path_fields__") else args
+    draccus.parse(config_class=config_class, args=args)
