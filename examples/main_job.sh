@@ -31,8 +31,13 @@ OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small
     --policy.aux_target_key=observation.environment_state \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \
-    --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" \
-    | { grep --line-buffered -oE "step:[0-9.]+[KM]? .*loss:[0-9.]+|End of training" || true; }
+    --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" | stdbuf -oL tr '\r' '\n' \
+    | awk -v total="$STEPS" -v every="$(( (STEPS / 12 + 99) / 100 * 100 ))" '
+        # LeRobot logs every 100 steps as "step:3K ... loss:0.123"; its progress bar has "[elapsed<eta".
+        /Training:.*\[[0-9:]+</ { match($0, /\[[0-9:]+<[0-9:?]+/); clock = substr($0, RSTART + 1, RLENGTH - 1) }
+        /step:[0-9.]+[KM]? .*loss:/ { step += 100; if (step % every == 0 || step == total) {
+            match($0, /loss:[0-9.]+/); printf "step %d/%d  %s  elapsed<remaining %s\n", step, total, substr($0, RSTART, RLENGTH), clock; fflush() } }
+        /End of training/ { print "training done"; fflush() }'
 
 echo "== [3/3] evaluating with async FCI in the sim ($EVAL_EPISODES episodes per task) -> $OUT/eval"
 "$BIN/ctvam-eval-async" --policy.path="$OUT/train/checkpoints/last/pretrained_model" \

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from lerobot_ctvam.async_queue import MODES, AsyncChunkQueue, ControlClock
 from lerobot_ctvam.fci_plots import ActionTrace, plot_action_traces
+from lerobot_ctvam.quiet import quiet_video_encoders
 from lerobot_ctvam.stats import wilson_interval
 
 PLOTTED_MODES = ("sync", "async", "fci")  # the action-trace figure: the two anchors and FCI
@@ -339,6 +340,7 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
 
 def main():
     init_logging()
+    quiet_video_encoders()
     register_third_party_plugins()
     eval_async_main()
 

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig
 from lerobot_ctvam.envs.fetch import FetchEnv, parse_tasks
 from lerobot_ctvam.envs.fetch_experts import make_expert, run_expert_episode
+from lerobot_ctvam.quiet import quiet_video_encoders
 
 
 @dataclass
@@ -162,6 +163,7 @@ def record_main(cfg: RecordConfig) -> None:
 
 
 def main() -> None:
+    quiet_video_encoders()
     try:
         record_main()
     except draccus.utils.ParsingError as e:
