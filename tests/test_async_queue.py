@@ -9,6 +9,7 @@ import torch
 
 from conftest import tiny_batch, tiny_config
 from lerobot_ctvam.async_queue import AsyncChunkQueue, ControlClock
+from lerobot_ctvam.flow import Overlap, uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 H = 8
@@ -89,27 +90,46 @@ def test_executed_stream_follows_the_schedule(mode, k, observation):
         assert [c.overlap for c in queue.chunks[1:]] == [0 if mode == "sync" else k] * (len(queue.chunks) - 1)
 
 
+def replay(policy, observation, queue, mode):
+    """Every chunk the queue got, recomputed from the same observation, Y_ov and seeded noise draws
+    (chunk noise, then eps_ov for the inpainting modes), straight through the policy's sampler."""
+    generator = torch.Generator().manual_seed(queue.seed)
+    chunks = []
+    for chunk in queue.chunks:
+        noise = uniform_noise((2, H, 4), generator=generator)
+        overlap = None
+        if chunk.overlap:
+            y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(chunk.overlap)], dim=1)
+            if mode in ("fci", "hard"):
+                overlap = Overlap(y_ov, uniform_noise(tuple(y_ov.shape), generator=generator), mode=mode)
+        policy.reset()
+        chunks.append(policy.predict_action_chunk(observation, noise=noise, overlap=overlap))
+    return chunks
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("mode", ["fci", "hard"])
 def test_overlap_equals_the_remaining_actions_exactly(mode, observation):
     k = 4
-    with AsyncChunkQueue(make_policy(), mode=mode, overlap=k, seed=0) as queue:
+    policy = make_policy()
+    with AsyncChunkQueue(policy, mode=mode, overlap=k, seed=0) as queue:
         run(queue, observation, 40)
-        assert len(queue.chunks) >= 6
-        for chunk in queue.chunks[1:]:
-            # Y_ov: the K actions executed from the old plan while this chunk was being computed.
-            y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(k)], dim=1)
-            assert torch.equal(chunk.actions[:, :k], y_ov)  # bit-exact at tau = 1
-            assert not torch.equal(chunk.actions[:, k:], y_ov[:, :1].expand(-1, H - k, -1))
+    assert len(queue.chunks) >= 6
+    for chunk, expected in zip(queue.chunks, replay(policy, observation, queue, mode), strict=True):
+        torch.testing.assert_close(chunk.actions, expected, rtol=0, atol=0)  # the sampler's own output
+    for chunk in queue.chunks[1:]:
+        # Y_ov: the K actions executed from the old plan while this chunk was being computed.
+        y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(k)], dim=1)
+        assert torch.equal(chunk.actions[:, :k], y_ov)  # bit-exact at tau = 1
 
 
 @pytest.mark.timeout(60)
 def test_without_inpainting_the_overlap_is_free(observation):
-    with AsyncChunkQueue(make_policy(), mode="async", overlap=4, seed=0) as queue:
+    policy = make_policy()
+    with AsyncChunkQueue(policy, mode="async", overlap=4, seed=0) as queue:
         run(queue, observation, 16)
-        chunk = queue.chunks[1]
-        y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(4)], dim=1)
-        assert not torch.allclose(chunk.actions[:, :4], y_ov)
+    for chunk, expected in zip(queue.chunks, replay(policy, observation, queue, "async"), strict=True):
+        torch.testing.assert_close(chunk.actions, expected, rtol=0, atol=0)  # sampled with no overlap at all
 
 
 @pytest.mark.timeout(60)

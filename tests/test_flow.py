@@ -27,11 +27,13 @@ def test_interpolation_endpoints_and_velocity_target():
     torch.testing.assert_close(per_sample, 0.7 * noise[1] + 0.3 * actions[1])
 
 
-def test_flow_time_is_clipped_beta():
-    tau = sample_flow_time(20000, 0.1, 0.9)
-    assert tau.min() >= 0.1 and tau.max() <= 0.9
-    assert abs(tau.mean().item() - 0.5) < 0.01  # Beta(2, 2) is symmetric
-    assert abs(tau.var().item() - 0.05) < 0.01  # Var Beta(2,2) = 1/20, barely changed by the clip
+def test_flow_time_is_beta_2_2_then_clipped():
+    tau = sample_flow_time(20000, 0.0, 1.0).sort().values
+    cdf = 3 * tau**2 - 2 * tau**3  # Beta(2, 2)
+    empirical = torch.arange(1, len(tau) + 1) / len(tau)
+    assert (empirical - cdf).abs().max() < 0.015  # Kolmogorov-Smirnov; Uniform(0.1, 0.9) is 0.034 off
+    clipped = sample_flow_time(20000, 0.1, 0.9)
+    assert clipped.min() == 0.1 and clipped.max() == 0.9  # clipped, not redrawn: the tails pile up at the ends
 
 
 def test_masked_loss_ignores_padded_steps_and_dims():
@@ -55,6 +57,15 @@ def test_euler_on_straight_path_reaches_data():
     data, noise = torch.randn(3, 8, 2, generator=g), uniform_noise((3, 8, 2), generator=g)
     out = euler_sample(lambda a, tau: velocity_target(noise, data), noise, num_steps=8)
     torch.testing.assert_close(out, data)
+
+
+def test_euler_evaluates_the_field_at_the_left_end_of_each_step():
+    """v = tau: forward Euler on the grid tau_i = i / N gives sum_i (i / N) / N = (N - 1) / (2 N),
+    where the exact integral is 1/2 and a grid shifted by one step would give (N + 1) / (2 N)."""
+    noise = torch.zeros(1, 8, 1)
+    for n in (1, 4, 8):
+        out = euler_sample(lambda a, tau: tau.view(-1, 1, 1).expand_as(a), noise, num_steps=n)
+        torch.testing.assert_close(out, torch.full_like(noise, (n - 1) / (2 * n)))
 
 
 def _recording_velocity(states):

@@ -4,10 +4,9 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import OBS_ENV_STATE
-from transformers import DINOv3ViTModel
+from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from conftest import tiny_batch, tiny_config
-from lerobot_ctvam.backbone import dinov3_config_from
 from lerobot_ctvam.flow import euler_sample
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.param_count import count_parameters, libero_shaped_config
@@ -92,7 +91,9 @@ def pretrained_backbone_dir(tmp_path_factory):
     """A DINOv3 checkpoint on disk, standing in for a hub id (loaded with the same from_pretrained)."""
     path = tmp_path_factory.mktemp("dinov3")
     torch.manual_seed(123)
-    DINOv3ViTModel(dinov3_config_from(tiny_config())).save_pretrained(path)
+    config = DINOv3ViTConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=48,
+                             hidden_act="silu", use_gated_mlp=True, num_register_tokens=4, patch_size=8)
+    DINOv3ViTModel(config).save_pretrained(path)  # transformers' own config, not one built by CT-VAM
     return path
 
 

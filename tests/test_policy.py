@@ -53,7 +53,11 @@ def test_preprocessor_maps_tasks_resizes_and_normalises(trained):
     batch = pre(raw_batch(dataset))
     assert batch[OBS_TASK_ID].tolist() == [TASKS.index(dataset[i]["task"]) for i in (0, 13, 30)]
     assert batch[PRIMARY].shape == (3, 3, IMAGE, IMAGE)  # recorded at 48 px, resized for the backbone
-    assert batch[PRIMARY].min() < -1.5  # ImageNet normalisation: black pixels go to about -2
+    # ImageNet normalisation per channel, whatever the dataset's own image statistics.
+    mean, std = torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225])
+    raw = torch.nn.functional.interpolate(raw_batch(dataset)[PRIMARY], size=(IMAGE, IMAGE), mode="bilinear", antialias=True)
+    expected = (raw.clamp(0, 1) - mean.view(1, 3, 1, 1)) / std.view(1, 3, 1, 1)
+    torch.testing.assert_close(batch[PRIMARY], expected, atol=1e-4, rtol=0)
     train = pre({**raw_batch(dataset), ACTION: torch.stack([dataset[i][ACTION] for i in (0, 13, 30)])})
     assert train[ACTION].abs().max() <= 1 + 1e-5  # MIN_MAX to [-1, 1], the support of the flow noise
 
@@ -209,20 +213,23 @@ def test_incompatible_checkpoint_is_refused(trained, tmp_path):
 
 
 def test_checkpoint_does_not_refetch_the_pretrained_backbone(tmp_path):
-    """A checkpoint trained from a pretrained backbone loads even when that backbone is gone."""
-    from transformers import DINOv3ViTModel
-
-    from lerobot_ctvam.backbone import dinov3_config_from
+    """A checkpoint trained from a pretrained backbone loads even when that backbone is gone, and acts the same."""
+    from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
     backbone_dir = tmp_path / "dinov3"
-    DINOv3ViTModel(dinov3_config_from(tiny_config())).save_pretrained(backbone_dir)
-    policy = CTVAMPolicy(tiny_config(vision_backbone=str(backbone_dir)))
+    vit = DINOv3ViTConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=48,
+                          hidden_act="silu", use_gated_mlp=True, layer_norm_eps=1e-6, rope_theta=50.0, patch_size=8)
+    DINOv3ViTModel(vit).save_pretrained(backbone_dir)
+    policy = CTVAMPolicy(tiny_config(vision_backbone=str(backbone_dir))).eval()
     policy.save_pretrained(tmp_path / "ckpt")
     shutil.rmtree(backbone_dir)
     loaded = CTVAMPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.model.backbone.frozen
     for a, b in zip(policy.state_dict().values(), loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+    images = torch.randn(2, 3, IMAGE, IMAGE)
+    with torch.no_grad():  # the same architecture (SiLU, eps, RoPE theta), so the same features bit for bit
+        torch.testing.assert_close(loaded.model.backbone(images), policy.model.backbone(images), rtol=0, atol=0)
 
 
 def test_model_card_renders_offline(trained, monkeypatch):
