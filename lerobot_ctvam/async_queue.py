@@ -24,7 +24,7 @@ import math
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,6 +39,16 @@ from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 Mode = Literal["sync", "async", "hard", "fci"]
 MODES: tuple[Mode, ...] = ("sync", "async", "hard", "fci")
 INPAINTING_MODES = {"hard", "fci"}  # need CT-VAM's `overlap` argument
+
+
+def chunk_length(policy: PreTrainedPolicy) -> int:
+    """Actions per `predict_action_chunk`: ACT's and CT-VAM's `chunk_size`; Diffusion Policy and
+    multi_task_dit return their `n_action_steps` (of a longer `horizon`)."""
+    config = policy.config
+    length = getattr(config, "chunk_size", None) or getattr(config, "n_action_steps", None)
+    if not length:
+        raise ValueError(f"{type(policy).__name__} has neither chunk_size nor n_action_steps: is it a chunking policy?")
+    return length
 
 
 @dataclass
@@ -100,7 +110,7 @@ class AsyncChunkQueue:
                 f"AsyncChunkQueue runs policies with n_obs_steps=1; this one has {policy.config.n_obs_steps}. "
                 "Use synchronous select_action for observation histories."
             )
-        policy_chunk = policy.config.chunk_size
+        policy_chunk = chunk_length(policy)
         self.chunk_size = policy_chunk if chunk_size is None else chunk_size
         if not 1 <= self.chunk_size <= policy_chunk:
             raise ValueError(f"chunk_size must be in [1, {policy_chunk}] (the policy's chunk), got {self.chunk_size}.")
@@ -119,7 +129,9 @@ class AsyncChunkQueue:
         self.adaptive_overlap = adaptive_overlap
         self.postprocessor = postprocessor
         self.seed = seed
-        self._lock = threading.Lock()
+        # Re-entrant: a signal handler (Ctrl-C) that calls close() or reset() runs in the thread that
+        # may be inside select_action, holding the lock.
+        self._lock = threading.RLock()
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ctvam-inference")
         self._closed = False
         self.reset()
@@ -143,14 +155,17 @@ class AsyncChunkQueue:
             self.inference_starts: list[int] = []  # control step of every inference started, in flight included
             self.executed: list[ExecutedStep] = []
 
-    def close(self) -> None:
-        """Stop the worker (after its current inference, if any). Idempotent."""
+    def close(self, timeout: float | None = None) -> None:
+        """Stop the worker, waiting at most ``timeout`` seconds (None: no limit) for an inference in
+        flight. Idempotent, and safe from a signal handler that interrupted select_action."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._drop_pending()
-            self._worker.shutdown(wait=True, cancel_futures=True)
+            pending, self._pending = self._pending, None
+        if pending is not None and not pending[0].cancel():
+            wait([pending[0]], timeout=timeout)
+        self._worker.shutdown(wait=timeout is None, cancel_futures=True)
 
     def __enter__(self):
         return self
@@ -183,10 +198,13 @@ class AsyncChunkQueue:
                 wait_s = self._take_over()
             if self.mode != "sync" and self._pending is None and len(self._plan) <= self.target_overlap():
                 self._submit(batch, overlap=len(self._plan))
-            action, chunk_id, index = self._plan.popleft()
+            action, chunk_id, index = self._plan[0]
+            # If the postprocessor raises, the action stays first in the plan and is not counted as executed.
+            out = action if self.postprocessor is None else self.postprocessor(action)
+            self._plan.popleft()
             self.executed.append(ExecutedStep(action, chunk_id, index, wait_s))
             self._step += 1
-        return action if self.postprocessor is None else self.postprocessor(action)
+        return out
 
     def target_overlap(self) -> int:
         """K_ov for the next inference: fixed, or ceil(L / dt) from the recent latencies."""
@@ -212,7 +230,7 @@ class AsyncChunkQueue:
         start = time.perf_counter()
         if isinstance(self.policy, CTVAMPolicy):
             device = self.policy.config.device
-            shape = (batch[OBS_STATE].shape[0], self.policy.config.chunk_size, self.policy.action_dim)
+            shape = (batch[OBS_STATE].shape[0], chunk_length(self.policy), self.policy.action_dim)
             noise = uniform_noise(shape, generator=self._generator).to(device)
             inpaint = None
             if y_ov is not None and self.mode in INPAINTING_MODES:
@@ -220,6 +238,9 @@ class AsyncChunkQueue:
                 inpaint = Overlap(actions=y_ov, noise=eps_ov, mode=self.mode)
             chunk = self.policy.predict_action_chunk(batch, noise=noise, overlap=inpaint)
         else:
+            if self.policy.config.observation_delta_indices is not None:
+                # Trained on observations with a time axis (Diffusion Policy): hand them one of length 1.
+                batch = {k: v[:, None] if k.startswith("observation.") and isinstance(v, Tensor) else v for k, v in batch.items()}
             with torch.no_grad():
                 chunk = self.policy.predict_action_chunk(batch)
         return chunk[:, : self.chunk_size], time.perf_counter() - start

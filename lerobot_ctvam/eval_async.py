@@ -33,7 +33,7 @@ from lerobot.utils.random_utils import set_seed
 from lerobot.utils.utils import init_logging
 from tqdm import tqdm
 
-from lerobot_ctvam.async_queue import MODES, AsyncChunkQueue, ControlClock
+from lerobot_ctvam.async_queue import MODES, AsyncChunkQueue, ControlClock, chunk_length
 from lerobot_ctvam.fci_plots import ActionTrace, plot_action_traces
 from lerobot_ctvam.quiet import quiet_video_encoders
 from lerobot_ctvam.stats import wilson_interval
@@ -281,7 +281,7 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
                     overlap=cfg.overlap,
                     control_period_s=cfg.control_period_s,
                     adaptive_overlap=cfg.adaptive_overlap,
-                    overlap_bounds=(cfg.overlap_min, cfg.overlap_max or max(1, policy.config.chunk_size // 2)),
+                    overlap_bounds=(cfg.overlap_min, cfg.overlap_max or max(1, chunk_length(policy) // 2)),
                     postprocessor=postprocessor,
                     seed=cfg.seed,
                 )

@@ -242,3 +242,79 @@ def test_invalid_settings_are_refused():
 def test_observation_histories_are_refused():
     with pytest.raises(ValueError, match="n_obs_steps=1"):
         AsyncChunkQueue(CTVAMPolicy(tiny_config(n_obs_steps=2)), mode="fci")
+
+
+def lerobot_policy(kind: str):
+    """LeRobot's own ACT and Diffusion Policy, tiny and without pretrained ResNet weights."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    config = tiny_config()
+    features = dict(input_features=config.input_features, output_features=config.output_features, device="cpu")
+    torch.manual_seed(0)
+    if kind == "act":
+        return ACTPolicy(ACTConfig(**features, chunk_size=H, n_action_steps=H, dim_model=32, dim_feedforward=64,
+                                   n_encoder_layers=1, n_decoder_layers=1, pretrained_backbone_weights=None))
+    return DiffusionPolicy(DiffusionConfig(**features, n_obs_steps=1, horizon=H, n_action_steps=H, down_dims=(32, 64),
+                                           crop_shape=None, pretrained_backbone_weights=None, use_group_norm=True,
+                                           num_inference_steps=2))
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_any_lerobot_chunking_policy_runs_sync_and_async(kind, mode, observation):
+    policy = lerobot_policy(kind).eval()
+    obs = {k: v for k, v in observation.items() if k != "observation.task_id"}
+    with AsyncChunkQueue(policy, mode=mode, overlap=4, seed=0) as queue:
+        actions = run(queue, obs, 12)
+    assert queue.chunk_size == H and len(actions) == 12 and all(a.shape == (2, 4) for a in actions)
+    assert [(s.chunk_id, s.index) for s in queue.executed] == expected_schedule(mode, 4, 12)
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_while_waiting_for_a_chunk_stops_cleanly(observation):
+    """A real SIGALRM handler closes the queue while select_action waits on a slow inference (the
+    non-re-entrant lock of old deadlocked here), then interrupts the control loop."""
+    import signal
+
+    queue = AsyncChunkQueue(make_policy(delay_s=3.0), mode="fci", overlap=4, seed=0)
+
+    def on_signal(signum, frame):
+        queue.close(timeout=0.1)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, on_signal)
+    start = time.perf_counter()
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.3)
+        with pytest.raises(KeyboardInterrupt):
+            queue.select_action(observation)  # cold start: waits for the 3 s inference
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert time.perf_counter() - start < 2.0
+    with pytest.raises(RuntimeError, match="closed"):
+        queue.select_action(observation)
+
+
+@pytest.mark.timeout(60)
+def test_a_failing_postprocessor_executes_nothing(observation):
+    calls = []
+
+    def postprocessor(action):
+        calls.append(1)
+        if len(calls) == 3:
+            raise ValueError("postprocessor failed on purpose")
+        return action
+
+    with AsyncChunkQueue(make_policy(), mode="fci", overlap=4, seed=0, postprocessor=postprocessor) as queue:
+        run(queue, observation, 2)
+        with pytest.raises(ValueError, match="on purpose"):
+            queue.select_action(observation)
+        assert len(queue.executed) == 2  # the action that never came out is not recorded
+        retried = queue.select_action(observation)
+        assert torch.equal(retried, queue.chunks[0].actions[:, 2]) and queue.executed[-1].index == 2
