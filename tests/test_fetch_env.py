@@ -218,6 +218,20 @@ def test_dart_noise_moves_the_episode_but_labels_stay_the_experts():
         np.testing.assert_array_equal(action, expert(state))
 
 
+def test_position_noise_blurs_what_the_expert_sees_not_the_recorded_state():
+    env = FetchEnv("push", 8, 8, 8, 8)
+    try:
+        steps, _ = run_expert_episode(env, seed=3, position_noise=0.02)
+        env.reset(seed=3)
+        start = env.sim_state()
+    finally:
+        env.close()
+    np.testing.assert_array_equal(steps[0][2].object_pos, start.object_pos)  # recorded states are the true ones
+    expert = PushExpert()
+    acted_on_noise = [not np.array_equal(action, expert(state)) for _, action, state in steps]
+    assert sum(acted_on_noise) >= len(steps) // 2  # the actions answer a noisy block position
+
+
 def test_importing_the_plugin_loads_no_simulator():
     """LeRobot imports every installed plugin in every process: registering the env must stay light."""
     script = (

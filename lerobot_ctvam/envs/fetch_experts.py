@@ -9,6 +9,7 @@ demonstrations are smooth enough for a policy to imitate. Measure them with::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 from tqdm import tqdm
@@ -98,7 +99,7 @@ def make_expert(task: str):
 
 
 def run_expert_episode(
-    env: FetchEnv, seed: int, action_noise: float = 0.0
+    env: FetchEnv, seed: int, action_noise: float = 0.0, position_noise: float = 0.0
 ) -> tuple[list[tuple[dict, np.ndarray, SimState]], bool]:
     """Roll the task's expert out from ``env.reset(seed=seed)``: ``([(observation, action, sim state), ...], success)``.
 
@@ -106,6 +107,8 @@ def run_expert_episode(
     while the returned actions stay the expert's own (DART, Laskey et al. 2017): the demonstrations then
     visit the states just off the expert's path and show how to come back from them, which is where a
     cloned policy drifts to in closed loop.
+    position_noise: std (metres) of Gaussian noise on the block's x and y as the expert sees them, drawn
+    every step: how precisely a policy must locate the block (a diagnostic; the returned states are true).
     """
     expert = make_expert(env.task)
     expert.reset()
@@ -114,7 +117,10 @@ def run_expert_episode(
     steps = []
     while True:
         state = env.sim_state()
-        action = expert(state)
+        seen = state
+        if position_noise > 0 and state.object_pos is not None:
+            seen = dataclasses.replace(state, object_pos=state.object_pos + [*rng.normal(0.0, position_noise, 2), 0.0])
+        action = expert(seen)
         steps.append((obs, action, state))
         executed = action.copy()
         if action_noise > 0:
@@ -124,14 +130,17 @@ def run_expert_episode(
             return steps, bool(info["is_success"])
 
 
-def measure(tasks: list[str], seeds: int, image_size: int = 32, action_noise: float = 0.0) -> dict[str, float]:
+def measure(
+    tasks: list[str], seeds: int, image_size: int = 32, action_noise: float = 0.0, position_noise: float = 0.0
+) -> dict[str, float]:
     """Expert success rate per task over seeds ``0..seeds-1``."""
     rates = {}
     for task in tasks:
         env = FetchEnv(task, image_size, image_size, image_size, image_size)
         try:
             wins = [
-                run_expert_episode(env, seed, action_noise)[1] for seed in tqdm(range(seeds), desc=task, leave=False)
+                run_expert_episode(env, seed, action_noise, position_noise)[1]
+                for seed in tqdm(range(seeds), desc=task, leave=False)
             ]
         finally:
             env.close()
@@ -145,8 +154,9 @@ def main() -> None:
     parser.add_argument("--tasks", default="reach,push,pick_and_place", help="comma-separated Fetch tasks")
     parser.add_argument("--seeds", type=int, default=100, help="episodes per task, seeded 0..seeds-1")
     parser.add_argument("--action_noise", type=float, default=0.0, help="std of the executed-motion noise (DART)")
+    parser.add_argument("--position_noise", type=float, default=0.0, help="std (m) of the noise on the block position the expert sees")
     args = parser.parse_args()
-    measure(parse_tasks(args.tasks), args.seeds, action_noise=args.action_noise)
+    measure(parse_tasks(args.tasks), args.seeds, action_noise=args.action_noise, position_noise=args.position_noise)
 
 
 if __name__ == "__main__":
