@@ -162,10 +162,8 @@ class AsyncChunkQueue:
             if self._closed:
                 return
             self._closed = True
-            pending, self._pending = self._pending, None
-        if pending is not None and not pending[0].cancel():
-            wait([pending[0]], timeout=timeout)
-        self._worker.shutdown(wait=timeout is None, cancel_futures=True)
+            self._drop_pending(timeout)
+            self._worker.shutdown(wait=timeout is None, cancel_futures=True)
 
     def __enter__(self):
         return self
@@ -173,11 +171,13 @@ class AsyncChunkQueue:
     def __exit__(self, *exc):
         self.close()
 
-    def _drop_pending(self) -> None:
+    def _drop_pending(self, timeout: float | None = None) -> None:
+        """Forget the inference in flight, waiting (at most ``timeout`` s) for it to finish: its result
+        (or error) belongs to a dropped plan."""
         pending = getattr(self, "_pending", None)
         self._pending = None
         if pending is not None and not pending[0].cancel():
-            pending[0].exception()  # wait for it to finish; the result (or error) belongs to a dropped plan
+            wait([pending[0]], timeout=timeout)
 
     # ----- control step -------------------------------------------------------------------------
 

@@ -44,10 +44,7 @@ def architecture_of(vit_config: DINOv3ViTConfig) -> dict:
 
 def load_pretrained_dinov3(name_or_path: str) -> DINOv3ViTModel:
     """A transformers DINOv3 from a hub id or local path, with the RoPE augmentation off."""
-    vit_config = DINOv3ViTConfig.from_pretrained(name_or_path)
-    for key, value in NO_ROPE_AUGMENTATION.items():
-        setattr(vit_config, key, value)
-    return DINOv3ViTModel.from_pretrained(name_or_path, config=vit_config)
+    return DINOv3ViTModel.from_pretrained(name_or_path, **NO_ROPE_AUGMENTATION)  # kwargs update its config
 
 
 def prime_factors(n: int) -> list[int]:

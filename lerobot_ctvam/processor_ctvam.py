@@ -103,7 +103,7 @@ class CameraFramesProcessorStep(ObservationProcessorStep):
         elif not frames.is_floating_point():
             raise ValueError(f"Camera '{key}' has dtype {frames.dtype}; CT-VAM takes uint8 or float frames in [0, 1].")
         else:
-            low, high = frames.min().item(), frames.max().item()
+            low, high = (value.item() for value in torch.aminmax(frames))
             if low < -1e-3 or high > 1 + 1e-3:
                 raise ValueError(
                     f"Camera '{key}' ({frames.dtype}) has values in [{low:.3g}, {high:.3g}]; CT-VAM takes float "
