@@ -33,12 +33,12 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
-from lerobot_ctvam.flow import Overlap, uniform_noise
+from lerobot_ctvam.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
-Mode = Literal["sync", "async", "hard", "fci"]
-MODES: tuple[Mode, ...] = ("sync", "async", "hard", "fci")
-INPAINTING_MODES = {"hard", "fci"}  # need CT-VAM's `overlap` argument
+Mode = Literal["sync", "async", "hard", "fci", "rtc"]
+MODES: tuple[Mode, ...] = ("sync", "async", "hard", "fci", "rtc")
+INPAINTING_MODES = {"hard", "fci", "rtc"}  # need CT-VAM's sampler (`prev_chunk_left_over`)
 
 
 def chunk_length(policy: PreTrainedPolicy) -> int:
@@ -72,8 +72,9 @@ class AsyncChunkQueue:
 
     Args:
         policy: a LeRobot chunking policy (`predict_action_chunk`). "hard" and "fci" need a CTVAMPolicy.
-        mode: "sync", "async" (no inpainting), "hard" (overlap clamped to Y_ov at every Euler step) or
-            "fci" (overlap kept on the flow path (1 - tau) eps_ov + tau Y_ov, equal to Y_ov at tau = 1).
+        mode: "sync", "async" (no inpainting), "hard" (overlap clamped to Y_ov at every Euler step),
+            "fci" (overlap kept on the flow path (1 - tau) eps_ov + tau Y_ov, equal to Y_ov at tau = 1) or
+            "rtc" (LeRobot's RTC guidance toward Y_ov); see `lerobot_ctvam/inpainting.py`.
         overlap: K_ov, the number of actions left when the next inference starts (async modes). With
             K_ov > H - K_ov a new plan is shorter than K_ov, and the next overlap is that whole plan.
         control_period_s: dt; used by the adaptive overlap (the caller's control clock paces the steps).
@@ -83,7 +84,8 @@ class AsyncChunkQueue:
         overlap_bounds: (min, max) of the adaptive K_ov; None: (1, H // 2). K_ov <= H // 2 keeps every
             later chunk long enough to hold the next overlap.
         postprocessor: the policy's postprocessor; None returns normalised actions.
-        seed: seeds the flow noise (chunk noise and eps_ov) at every reset, for reproducible rollouts.
+        seed: seeds the flow noise (eps_ov is the chunk noise's first K_ov rows) at every reset, for
+            reproducible rollouts.
     """
 
     LATENCY_WINDOW = 5  # latencies the adaptive overlap looks back on
@@ -229,14 +231,14 @@ class AsyncChunkQueue:
     def _infer(self, batch: dict[str, Tensor], y_ov: Tensor | None) -> tuple[Tensor, float]:
         start = time.perf_counter()
         if isinstance(self.policy, CTVAMPolicy):
-            device = self.policy.config.device
             shape = (batch[OBS_STATE].shape[0], chunk_length(self.policy), self.policy.action_dim)
-            noise = uniform_noise(shape, generator=self._generator).to(device)
-            inpaint = None
-            if y_ov is not None and self.mode in INPAINTING_MODES:
-                eps_ov = uniform_noise(tuple(y_ov.shape), generator=self._generator).to(device)
-                inpaint = Overlap(actions=y_ov, noise=eps_ov, mode=self.mode)
-            chunk = self.policy.predict_action_chunk(batch, noise=noise, overlap=inpaint)
+            noise = uniform_noise(shape, generator=self._generator)
+            inpainting = self.mode if self.mode in INPAINTING_MODES else "none"
+            # The K_ov leftover actions execute while this chunk is computed: the inference delay.
+            delay = None if y_ov is None else y_ov.shape[1]
+            chunk = self.policy.predict_action_chunk(
+                batch, noise=noise, prev_chunk_left_over=y_ov, inference_delay=delay, inpainting=inpainting
+            )
         else:
             if self.policy.config.observation_delta_indices is not None:
                 # Trained on observations with a time axis (Diffusion Policy): hand them one of length 1.

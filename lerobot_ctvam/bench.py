@@ -5,6 +5,7 @@
     ctvam-bench success --dataset.root=DIR    # Fetch success at an equal budget: CT-VAM, diffusion, ACT
     ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
     ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
+    ctvam-bench rollout --policy.path=DIR   # lerobot-rollout on the simulated robot: sync vs RTC engine modes
 
 Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
 7-D action); success and ablations train on a recorded Fetch dataset (see bench_budget.py). All use
@@ -37,7 +38,7 @@ from lerobot.utils.constants import (
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from lerobot_ctvam import bench_budget, learning_curve
+from lerobot_ctvam import bench_budget, bench_rollout, learning_curve
 from lerobot_ctvam.bench_plots import plot_latency, plot_success
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.flow import euler_sample, uniform_noise
@@ -319,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     curve.add_argument("--overlap", type=int, default=4)
     curve.add_argument("--title", default="CT-VAM small on Fetch: async FCI success against training time")
     curve.add_argument("--output_dir", default="outputs/curve")
-    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"]):
+    bench_rollout.add_rollout_args(sub)
+    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["rollout"]):
         add_docs_arg(p)
     return parser
 
@@ -335,6 +337,8 @@ def main() -> None:
         table = bench_latency(args.repeats, out / "img")
     elif args.bench == "train-throughput":
         table = bench_train_throughput(args.batch_size, args.repeats)
+    elif args.bench == "rollout":
+        table = bench_rollout.bench_rollout(args)
     elif args.bench == "success":
         table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget", out / "img")
     else:

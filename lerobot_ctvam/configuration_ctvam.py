@@ -13,7 +13,10 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_ctvam.inpainting import INPAINTING_MODES, Inpainting
 
 logger = logging.getLogger(__name__)
 
@@ -122,6 +125,12 @@ class CTVAMConfig(PreTrainedConfig):
             integer offset of up to this many pixels (replicate-padded; DrQ's random shift). 0 disables it.
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
+        inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
+            leftover actions to the new chunk (LeRobot's RTC engine, the policy server, ctvam-eval-async):
+            "fci" (kept on the flow path, exact at tau = 1), "hard" (clamped), "rtc" (LeRobot's RTC
+            guidance, `rtc_config`'s schedule and weight) or "none"; see `lerobot_ctvam/inpainting.py`.
+        rtc_config: LeRobot's RTC settings (prefix schedule, max guidance weight, execution horizon);
+            lerobot-rollout --inference.type=rtc sets it. None: LeRobot's defaults where "rtc" needs them.
     """
 
     preset: Literal["paper", "small"] = "paper"
@@ -183,6 +192,8 @@ class CTVAMConfig(PreTrainedConfig):
     num_inference_steps: int = 8
     do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
+    inpainting: Inpainting = "fci"
+    rtc_config: RTCConfig | None = None  # set by lerobot-rollout --inference.type=rtc (--inference.rtc.*)
 
     # Training preset
     image_random_shift: int | None = None
@@ -233,6 +244,8 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(f"num_action_queries must be >= 1, got {self.num_action_queries}.")
         if not 0.0 <= self.tau_min < self.tau_max <= 1.0:
             raise ValueError(f"Need 0 <= tau_min < tau_max <= 1, got {self.tau_min}, {self.tau_max}.")
+        if self.inpainting not in INPAINTING_MODES:
+            raise ValueError(f"inpainting must be one of {list(INPAINTING_MODES)}, got {self.inpainting!r}.")
         if self.num_inference_steps < 1:
             raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
         if self.freeze_backbone and self.vision_backbone is None:

@@ -5,7 +5,7 @@ plus the execution settings below, and runs every task once per mode on the same
 
     ctvam-eval-async --policy.path=outputs/train/x/checkpoints/last/pretrained_model \
         --env.type=fetch --env.task=reach,push --eval.n_episodes=10 --eval.batch_size=1 \
-        --control_period_s=0.04 --overlap=4 --modes='[sync,async,hard,fci]'
+        --control_period_s=0.04 --overlap=4 --modes='[sync,async,hard,fci,rtc]'
 
 The env advances one action per control period dt; when no action is ready the loop waits, as a robot
 would, and the wait is the exposed stall S. Per episode, T = N_actions dt + S (the real-time-equivalent
@@ -45,7 +45,7 @@ PLOTTED_MODES = ("sync", "async", "fci")  # the action-trace figure: the two anc
 class AsyncEvalConfig(EvalPipelineConfig):
     # Control period dt in seconds (0.04 = 25 Hz, Fetch's rate).
     control_period_s: float = 0.04
-    # Execution modes to compare, each on the same seeds: sync, async (no inpainting), hard, fci.
+    # Execution modes to compare, each on the same seeds: sync, async (no inpainting), hard, fci, rtc.
     modes: list[str] = field(default_factory=lambda: list(MODES))
     # K_ov: actions left in the plan when the next inference starts (async modes).
     overlap: int = 4

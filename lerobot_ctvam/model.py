@@ -11,7 +11,6 @@ from torch import Tensor, nn
 from lerobot_ctvam.backbone import DINOv3Taps
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.flow import (
-    Overlap,
     euler_sample,
     interpolate,
     masked_mse,
@@ -20,6 +19,7 @@ from lerobot_ctvam.flow import (
     velocity_target,
 )
 from lerobot_ctvam.fusion import WristQueryFusion
+from lerobot_ctvam.inpainting import Join
 from lerobot_ctvam.tars import KV, TARSLayer
 
 
@@ -207,15 +207,22 @@ class CTVAM(nn.Module):
         aux = masked_mse(perceived, aux_target, torch.ones_like(aux_target, dtype=torch.bool), reduction)
         return loss + self.config.aux_loss_weight * aux, aux
 
-    def sample(self, obs: Observation, noise: Tensor | None = None, overlap: Overlap | None = None) -> Tensor:
-        """Euler sampling of a normalised chunk (B, H, d_a); the memory K/V is computed once for all steps."""
+    def sample(self, obs: Observation, noise: Tensor | None = None, join: Join | None = None) -> Tensor:
+        """Euler sampling of a normalised chunk (B, H, d_a); the memory K/V is computed once for all steps.
+
+        join: how the leftover of the executing chunk enters (`inpainting.join_for`)."""
         b = obs.state.shape[0]
         if noise is None:
             noise = uniform_noise((b, self.config.chunk_size, self.action_dim), device=obs.state.device)
+        join = join or Join()
         memory = self.encode(obs)
-        return euler_sample(
-            lambda a, tau: self.velocity(a, tau, memory), noise, self.config.num_inference_steps, overlap
-        )
+
+        def velocity(a: Tensor, tau: Tensor) -> Tensor:
+            return self.velocity(a, tau, memory)
+
+        if join.guidance is not None:
+            velocity = join.guidance(velocity)
+        return euler_sample(velocity, noise, self.config.num_inference_steps, join.overlap)
 
     def gate_values(self) -> dict[str, float]:
         """Mean learned gates over decoder layers (TARS mode only), for the training log."""

@@ -9,6 +9,8 @@ from typing import Any
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors import SafetensorError, safe_open
 from torch import Tensor
@@ -16,7 +18,8 @@ from torch import Tensor
 from lerobot_ctvam.augment import random_shift
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest_of, fingerprint_of
-from lerobot_ctvam.flow import Overlap
+from lerobot_ctvam.flow import uniform_noise
+from lerobot_ctvam.inpainting import Inpainting, Join, join_for
 from lerobot_ctvam.model import CTVAM, Observation
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
 
@@ -54,6 +57,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         # Travels with the weights, so a config.json edited after training (e.g. tasks reordered) is caught.
         digest = torch.tensor(list(digest_of(self.fingerprint)), dtype=torch.uint8)
         self.register_buffer("fingerprint_digest", digest)
+        self.init_rtc_processor()
         self.reset()
 
     @classmethod
@@ -235,9 +239,9 @@ class CTVAMPolicy(PreTrainedPolicy):
             return torch.autocast(device_type=torch.device(self.config.device).type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, overlap: Overlap | None) -> Tensor:
+    def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, join: Join | None = None) -> Tensor:
         with self._autocast():
-            chunk = self.model.sample(self._observation(stacked), noise=noise, overlap=overlap).float()
+            chunk = self.model.sample(self._observation(stacked), noise=noise, join=join).float()
         if not torch.isfinite(chunk).all():
             raise ValueError(
                 f"CT-VAM's actions came out NaN or inf: the normalised '{OBS_STATE}' reaches "
@@ -246,16 +250,45 @@ class CTVAMPolicy(PreTrainedPolicy):
             )
         return chunk
 
+    # ----- LeRobot's RTC contract (lerobot-rollout --inference.type=rtc, the policy server) ------
+
+    def supports_rtc(self) -> bool:
+        return True
+
+    def init_rtc_processor(self) -> None:
+        """LeRobot calls this after setting `config.rtc_config`; "rtc" inpainting guides with it."""
+        self.rtc_processor = RTCProcessor(self.config.rtc_config or RTCConfig())
+
     @torch.no_grad()
     def predict_action_chunk(
-        self, batch: dict[str, Tensor], noise: Tensor | None = None, overlap: Overlap | None = None, **kwargs
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        execution_horizon: int | None = None,
+        inpainting: Inpainting | None = None,
+        **kwargs,
     ) -> Tensor:
         """(B, H, d_a) normalised chunk from the current observation (history kept across calls).
 
-        overlap: inpaint the chunk's first K_ov actions (FCI or hard inpainting, see `flow.Overlap`).
+        prev_chunk_left_over: the executing chunk's actions not yet executed (normalised, (T, d_a) or
+            (B, T, d_a); index 0 is the action for this observation's step), as LeRobot's RTC engine passes
+            them; the new chunk starts from them as `inpainting` says (default `config.inpainting`).
+        inference_delay: the actions that will execute while this chunk is computed: how many leading
+            actions FCI and hard inpainting fix (default: the whole leftover), RTC's frozen prefix.
+        execution_horizon: RTC's guidance horizon (default `config.rtc_config.execution_horizon`).
         """
         self.eval()
-        return self._sample(self._remember(batch), noise, overlap)
+        stacked = self._remember(batch)
+        if noise is None:
+            noise = uniform_noise((stacked[OBS_STATE].shape[0], self.config.chunk_size, self.action_dim))
+        noise = noise.to(stacked[OBS_STATE].device)
+        join = join_for(
+            inpainting or self.config.inpainting, prev_chunk_left_over, noise, inference_delay, execution_horizon,
+            self.rtc_processor,
+        )
+        return self._sample(stacked, noise, join)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
@@ -263,6 +296,6 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.eval()
         stacked = self._remember(batch)
         if not self._action_queue:
-            chunk = self._sample(stacked, noise, None)[:, : self.config.n_action_steps]
+            chunk = self._sample(stacked, noise)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
         return self._action_queue.popleft()

@@ -1,6 +1,7 @@
 """Shared fixtures: a tiny LeRobot dataset written with LeRobotDataset.create, and tiny CT-VAM configs."""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -10,9 +11,12 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+from lerobot_ctvam.envs.fetch_spec import ACTION_NAMES, STATE_NAMES, TASK_DESCRIPTIONS
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 PRIMARY = "observation.images.front"
 WRIST = "observation.images.wrist"
@@ -103,3 +107,27 @@ def tiny_dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "tiny"
     write_dataset(root)
     return root
+
+
+def write_fetch_checkpoint(path: Path, task: str = "reach", image: int = IMAGE, **overrides) -> Path:
+    """A tiny, untrained CT-VAM for the Fetch suite's keys (one task), saved with its processors as
+    lerobot-train saves them."""
+    features = {
+        f"observation.images.{view}": PolicyFeature(FeatureType.VISUAL, (3, image, image)) for view in ("external", "gripper")
+    }
+    features[OBS_STATE] = PolicyFeature(FeatureType.STATE, (len(STATE_NAMES),))
+    config = CTVAMConfig(
+        input_features=features,
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (len(ACTION_NAMES),))},
+        **{**TINY, "image_size": image, "tasks": [TASK_DESCRIPTIONS[task]], **overrides},
+    )
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(config)
+    stats = {
+        OBS_STATE: {"mean": torch.zeros(len(STATE_NAMES)), "std": torch.ones(len(STATE_NAMES))},
+        ACTION: {"min": -torch.ones(len(ACTION_NAMES)), "max": torch.ones(len(ACTION_NAMES))},
+    }
+    pre, post = make_pre_post_processors(config, dataset_stats=stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(path)
+    return path

@@ -9,7 +9,7 @@ import torch
 
 from conftest import tiny_batch, tiny_config
 from lerobot_ctvam.async_queue import AsyncChunkQueue, ControlClock
-from lerobot_ctvam.flow import Overlap, uniform_noise
+from lerobot_ctvam.flow import Overlap, euler_sample, uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 H = 8
@@ -74,7 +74,7 @@ def expected_schedule(mode: str, k: int, steps: int) -> list[tuple[int, int]]:
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("mode,k", [("sync", 0), ("async", 4), ("async", 2), ("hard", 3), ("fci", 4), ("fci", 1)])
+@pytest.mark.parametrize("mode,k", [("sync", 0), ("async", 4), ("async", 2), ("hard", 3), ("fci", 4), ("fci", 1), ("rtc", 3)])
 def test_executed_stream_follows_the_schedule(mode, k, observation):
     steps = 29
     with AsyncChunkQueue(make_policy(), mode=mode, overlap=max(k, 1), seed=0) as queue:
@@ -91,19 +91,19 @@ def test_executed_stream_follows_the_schedule(mode, k, observation):
 
 
 def replay(policy, observation, queue, mode):
-    """Every chunk the queue got, recomputed from the same observation, Y_ov and seeded noise draws
-    (chunk noise, then eps_ov for the inpainting modes), straight through the policy's sampler."""
+    """Every chunk the queue got, recomputed from the same observation, Y_ov and seeded noise draws,
+    straight through the policy's sampler (FCI's eps_ov = the chunk noise's first K rows)."""
     generator = torch.Generator().manual_seed(queue.seed)
     chunks = []
     for chunk in queue.chunks:
         noise = uniform_noise((2, H, 4), generator=generator)
         overlap = None
-        if chunk.overlap:
+        if chunk.overlap and mode in ("fci", "hard"):
             y_ov = torch.stack([queue.executed[chunk.start_step + j].action for j in range(chunk.overlap)], dim=1)
-            if mode in ("fci", "hard"):
-                overlap = Overlap(y_ov, uniform_noise(tuple(y_ov.shape), generator=generator), mode=mode)
+            overlap = Overlap(y_ov, noise[:, : chunk.overlap], mode=mode)
         policy.reset()
-        chunks.append(policy.predict_action_chunk(observation, noise=noise, overlap=overlap))
+        obs = policy._observation(policy._remember(observation))
+        chunks.append(euler_sample(lambda a, tau: policy.model.velocity(a, tau, policy.model.encode(obs)), noise, policy.config.num_inference_steps, overlap))
     return chunks
 
 
@@ -232,7 +232,7 @@ def test_reset_and_close_never_deadlock(observation):
 def test_invalid_settings_are_refused():
     policy = make_policy()
     with pytest.raises(ValueError, match="mode"):
-        AsyncChunkQueue(policy, mode="rtc")
+        AsyncChunkQueue(policy, mode="bid")
     with pytest.raises(ValueError, match="overlap"):
         AsyncChunkQueue(policy, mode="fci", overlap=H)
     with pytest.raises(ValueError, match="chunk_size"):
@@ -246,7 +246,6 @@ def test_observation_histories_are_refused():
 
 def lerobot_policy(kind: str):
     """LeRobot's own ACT and Diffusion Policy, tiny and without pretrained ResNet weights."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig

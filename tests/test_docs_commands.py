@@ -1,9 +1,10 @@
-"""Every `lerobot-train`, `lerobot-eval` and `ctvam-*` command in README.md and docs/ parses with the real
-CLI parsers (LeRobot's path-argument filtering, then draccus or argparse; nothing runs), so a documented
-command cannot rot."""
+"""Every `lerobot-train`, `lerobot-eval`, `lerobot-rollout` and `ctvam-*` command in README.md and docs/
+parses with the real CLI parsers (LeRobot's path-argument filtering, then draccus or argparse; nothing
+runs), so a documented command cannot rot."""
 
 import re
 import shlex
+import sys
 from pathlib import Path
 
 import draccus
@@ -11,7 +12,11 @@ import pytest
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.configs.parser import filter_path_args
 from lerobot.configs.train import TrainPipelineConfig
+from lerobot.async_inference.configs import PolicyServerConfig
+from lerobot.rollout.configs import RolloutConfig
+from lerobot.scripts import lerobot_rollout  # noqa: F401  (registers LeRobot's robots, as the CLI does)
 
+from conftest import write_fetch_checkpoint
 from lerobot_ctvam import bench
 from lerobot_ctvam.eval_async import AsyncEvalConfig
 from lerobot_ctvam.record import RecordConfig
@@ -22,6 +27,8 @@ CONFIGS = {
     "lerobot-eval": EvalPipelineConfig,
     "ctvam-record": RecordConfig,
     "ctvam-eval-async": AsyncEvalConfig,
+    "lerobot-rollout": RolloutConfig,
+    "ctvam-serve": PolicyServerConfig,
 }
 ARGPARSE = {"ctvam-bench": bench.build_parser}
 FENCE = re.compile(r"```(?:bash|sh|shell)\n(.*?)```", re.DOTALL)
@@ -48,8 +55,12 @@ def test_the_docs_have_commands_of_every_kind():
 
 
 @pytest.mark.parametrize("words", [w for _, w in COMMANDS], ids=[name for name, _ in COMMANDS])
-def test_documented_command_parses(words):
+def test_documented_command_parses(words, tmp_path, monkeypatch):
     program, args = words[0], words[1:]
+    if program == "lerobot-rollout":  # it loads the policy's config while parsing: a real checkpoint stands in
+        checkpoint = write_fetch_checkpoint(tmp_path / "ckpt", task="push")
+        args = [f"--policy.path={checkpoint}" if a.startswith("--policy.path=") else a for a in args]
+        monkeypatch.setattr(sys, "argv", [program, *args])  # where LeRobot's config reads --policy.path
     if program in ARGPARSE:
         ARGPARSE[program]().parse_args(args)
         return

@@ -8,41 +8,11 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.policies.factory import make_pre_post_processors
-from lerobot.utils.constants import ACTION, OBS_STATE
 
-from conftest import TINY
-from lerobot_ctvam.configuration_ctvam import CTVAMConfig
-from lerobot_ctvam.envs.fetch import ACTION_NAMES, STATE_NAMES, TASKS
-from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from conftest import write_fetch_checkpoint
 
 EVAL_ASYNC = str(Path(sys.executable).with_name("ctvam-eval-async"))
 IMAGE = 32
-
-
-def write_fetch_checkpoint(path: Path) -> Path:
-    """A tiny, untrained CT-VAM for the Fetch keys, saved with its processors like lerobot-train does."""
-    features = {
-        f"observation.images.{view}": PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE)) for view in ("external", "gripper")
-    }
-    features[OBS_STATE] = PolicyFeature(FeatureType.STATE, (len(STATE_NAMES),))
-    config = CTVAMConfig(
-        input_features=features,
-        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (len(ACTION_NAMES),))},
-        **{**TINY, "image_size": IMAGE, "tasks": [TASKS["reach"].description]},
-    )
-    torch.manual_seed(0)
-    policy = CTVAMPolicy(config)
-    stats = {
-        OBS_STATE: {"mean": torch.zeros(len(STATE_NAMES)), "std": torch.ones(len(STATE_NAMES))},
-        ACTION: {"min": -torch.ones(len(ACTION_NAMES)), "max": torch.ones(len(ACTION_NAMES))},
-    }
-    pre, post = make_pre_post_processors(config, dataset_stats=stats)
-    for part in (policy, pre, post):
-        part.save_pretrained(path)
-    return path
 
 
 @pytest.mark.timeout(240)
@@ -76,7 +46,7 @@ def test_eval_async_cli_reports_every_mode(tmp_path):
     assert "| reach | fci |" in proc.stdout and "S-L0 ms" in proc.stdout
 
     info = json.loads((out / "eval_async_info.json").read_text())
-    assert set(info["results"]["reach"]) == {"sync", "async", "hard", "fci"}
+    assert set(info["results"]["reach"]) == {"sync", "async", "hard", "fci", "rtc"}
     for mode, episodes in info["per_episode"]["reach"].items():
         assert len(episodes) == 2
         # Every chunk after the first adds H - K actions (H for sync), so the starts are fixed by the schedule.
@@ -89,4 +59,4 @@ def test_eval_async_cli_reports_every_mode(tmp_path):
         assert row["T_s"] == pytest.approx(row["n_actions"] * 0.01 + row["stall_s"])
     assert (out / "actions_reach.png").stat().st_size > 0
     videos = sorted(p.name for p in (out / "videos").iterdir())
-    assert len(videos) == 4 and all(v.startswith("reach_") and v.endswith(".mp4") for v in videos)
+    assert len(videos) == 5 and all(v.startswith("reach_") and v.endswith(".mp4") for v in videos)

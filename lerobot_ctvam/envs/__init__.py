@@ -1,1 +1,2 @@
-"""Simulated suites for CT-VAM: the Fetch MuJoCo tasks (``--env.type=fetch``) and their scripted experts."""
+"""Simulated suites for CT-VAM: the Fetch MuJoCo tasks (``--env.type=fetch``), their scripted experts, and
+the same suite as a LeRobot robot (``--robot.type=fetch_sim``) for lerobot-rollout and the robot client."""

@@ -1,0 +1,175 @@
+"""FetchSim: the Fetch suite as a LeRobot `Robot`, for `lerobot-rollout` and LeRobot's async robot client.
+
+It keeps time like a real arm: from the first command on, the sim advances one control step per period
+of wall time whether or not an action came. A period without an action holds the arm (no motion, the last gripper command), so an
+inference that stalls costs the episode time, as it would on hardware. Episodes run back to back, each
+from the next seed (solved starts drawn again, as in the suite); their outcomes are logged, and written
+as JSON at disconnect when `results_path` is set.
+"""
+
+import json
+import logging
+import time
+from typing import Any
+
+import numpy as np
+from lerobot.robots.robot import Robot
+from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
+
+from lerobot_ctvam.envs.config_fetch_sim import FetchSimConfig
+from lerobot_ctvam.envs.fetch import FetchEnv
+from lerobot_ctvam.envs.fetch_spec import CAMERAS
+
+logger = logging.getLogger(__name__)
+
+# LeRobot's runtime takes a robot's scalar features only when they end in .pos or .vel
+# (lerobot/rollout/context.py). Same order as the suite's state and action vectors.
+ROBOT_STATE_NAMES = [
+    "grip_x.pos", "grip_y.pos", "grip_z.pos",
+    "finger_r.pos", "finger_l.pos",
+    "grip_x.vel", "grip_y.vel", "grip_z.vel",
+    "finger_r.vel", "finger_l.vel",
+]  # fmt: skip
+ROBOT_ACTION_NAMES = ["x.vel", "y.vel", "z.vel", "gripper.pos"]  # the suite's dx, dy, dz (5 cm/step at 1), gripper (> 0 opens)
+
+# A period counts as missed (the arm holds) once 1.5 periods have passed since the last step: the
+# control loop's own jitter never inserts a hold step.
+MISSED_PERIOD = 1.5
+
+
+class FetchSim(Robot):
+    config_class = FetchSimConfig
+    name = "fetch_sim"
+
+    def __init__(self, config: FetchSimConfig):
+        super().__init__(config)
+        self.config = config
+        self.period_s = 1.0 / config.fps
+        self.episodes: list[dict[str, Any]] = []
+        self._env: FetchEnv | None = None
+
+    @property
+    def observation_features(self) -> dict:
+        size = self.config.image_size
+        return {**dict.fromkeys(ROBOT_STATE_NAMES, float), **{view: (size, size, 3) for view in CAMERAS}}
+
+    @property
+    def action_features(self) -> dict:
+        return dict.fromkeys(ROBOT_ACTION_NAMES, float)
+
+    @property
+    def is_connected(self) -> bool:
+        return self._env is not None
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True
+
+    def calibrate(self) -> None:
+        pass
+
+    def configure(self) -> None:
+        pass
+
+    @check_if_already_connected
+    def connect(self, calibrate: bool = True) -> None:
+        size = self.config.image_size
+        self._env = FetchEnv(self.config.task, size, size, size, size, self.config.episode_length)
+        self._last_step_s: float | None = None
+        self._start_episode(self.config.seed)
+        logger.info("fetch_sim connected: %s, %d Hz, first seed %d", self.config.task, self.config.fps, self.config.seed)
+
+    @check_if_not_connected
+    def get_observation(self) -> dict[str, Any]:
+        self._hold_missed_periods()
+        obs = self._observation
+        return {**dict(zip(ROBOT_STATE_NAMES, obs["agent_pos"].tolist(), strict=True)), **obs["pixels"]}
+
+    @check_if_not_connected
+    def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
+        missing = [name for name in ROBOT_ACTION_NAMES if name not in action]
+        if missing:
+            hint = (
+                " (LeRobot's return to the initial position sends joint positions: fetch_sim moves by velocity "
+                "commands, so run lerobot-rollout with --return_to_initial_position=false)"
+                if set(action) <= set(ROBOT_STATE_NAMES) else ""
+            )
+            raise KeyError(f"fetch_sim action is missing {missing}; it has {sorted(action)}{hint}.")
+        command = np.clip(np.array([float(action[n]) for n in ROBOT_ACTION_NAMES], dtype=np.float32), -1.0, 1.0)
+        if not np.isfinite(command).all():
+            raise ValueError(f"fetch_sim got a non-finite action {action}.")
+        if self._last_step_s is None:
+            self._last_step_s = self._episode["started_s"] = time.perf_counter() - self.period_s
+        self._hold_missed_periods()
+        early_s = self._last_step_s + self.period_s - time.perf_counter()
+        if early_s > 0:  # a command comes at most once per period, as a real controller takes it
+            time.sleep(early_s)
+        self._step(command, held=False)
+        return dict(zip(ROBOT_ACTION_NAMES, command.tolist(), strict=True))
+
+    @check_if_not_connected
+    def disconnect(self) -> None:
+        self._env.close()
+        self._env = None
+        summary = self.summary()
+        logger.info(
+            "fetch_sim: %d/%d episodes solved (%s); %d held steps of %d",
+            summary["successes"], summary["episodes"], self.config.task, summary["held_steps"], summary["steps"],
+        )
+        if self.config.results_path is not None:
+            self.config.results_path.parent.mkdir(parents=True, exist_ok=True)
+            self.config.results_path.write_text(json.dumps({"summary": summary, "episodes": self.episodes}, indent=2))
+
+    def summary(self) -> dict[str, Any]:
+        """Outcomes of the finished episodes, and how the actions arrived (an episode in progress is left out)."""
+        done = self.episodes
+        jumps = [j for e in done for j in e["action_jumps"]]
+        steps = sum(e["steps"] for e in done)
+        return {
+            "task": self.config.task,
+            "episodes": len(done),
+            "successes": sum(e["success"] for e in done),
+            "success_rate": sum(e["success"] for e in done) / len(done) if done else None,
+            "steps": steps,
+            "held_steps": sum(e["held_steps"] for e in done),
+            "action_jump_mean": float(np.mean(jumps)) if jumps else None,
+            "action_jump_max": float(np.max(jumps)) if jumps else None,
+            "commands_per_s": sum(e["steps"] - e["held_steps"] for e in done) / max(sum(e["wall_s"] for e in done), 1e-9),
+        }
+
+    def _start_episode(self, seed: int) -> None:
+        self._observation, info = self._env.reset(seed=seed)
+        self._episode = {
+            "seed": seed, "success": False, "steps": 0, "held_steps": 0, "action_jumps": [],
+            "resampled_starts": info["resampled_starts"], "started_s": time.perf_counter(),
+        }  # fmt: skip
+        self._gripper = 0.0
+        self._last_command: np.ndarray | None = None
+
+    def _hold_missed_periods(self) -> None:
+        if self._last_step_s is None:  # the clock starts with the first command (start-up costs no steps)
+            return
+        # Counted once, so a sim step slower than a period cannot keep this catching up forever.
+        missed = int((time.perf_counter() - self._last_step_s) / self.period_s - (MISSED_PERIOD - 1))
+        for _ in range(missed):
+            self._step(np.array([0.0, 0.0, 0.0, self._gripper], dtype=np.float32), held=True)
+
+    def _step(self, command: np.ndarray, held: bool) -> None:
+        episode = self._episode
+        if not held:
+            if self._last_command is not None:
+                episode["action_jumps"].append(float(np.abs(command - self._last_command).max()))
+            self._last_command, self._gripper = command, float(command[3])
+        self._observation, _, terminated, truncated, info = self._env.step(command)
+        self._last_step_s = self._last_step_s + self.period_s if held else time.perf_counter()
+        episode["steps"] += 1
+        episode["held_steps"] += held
+        if terminated or truncated:
+            episode["success"] = bool(info["is_success"])
+            episode["wall_s"] = time.perf_counter() - episode.pop("started_s")
+            self.episodes.append(episode)
+            logger.info(
+                "fetch_sim episode %d (seed %d): %s in %d steps",
+                len(self.episodes), episode["seed"], "solved" if episode["success"] else "not solved", episode["steps"],
+            )
+            self._start_episode(episode["seed"] + 1)

@@ -1,0 +1,104 @@
+"""How the leftover actions of the executing chunk join the next chunk, for every caller of the sampler.
+
+`CTVAMPolicy.predict_action_chunk` takes LeRobot's RTC arguments (``prev_chunk_left_over``,
+``inference_delay``, ``execution_horizon``) from LeRobot's RTC engine (`lerobot-rollout
+--inference.type=rtc`), the policy server and our `AsyncChunkQueue` alike, and `join_for` turns them
+into what the Euler loop needs:
+
+* ``fci``: the first K actions are kept on the flow path (1 - tau) eps + tau Y_ov (`flow.Overlap`), so
+  the new chunk starts with exactly the leftover Y_ov at tau = 1 (the paper's flow-consistent inpainting);
+* ``hard``: those K actions are clamped to Y_ov at every Euler step;
+* ``rtc``: LeRobot's `RTCProcessor` guidance (Black et al. 2025) pulls the predicted clean chunk toward
+  the leftover with prefix weights over the execution horizon; the chunk only approaches Y_ov;
+* ``none``: the leftover is ignored.
+
+K = the inference delay (the actions that execute while the chunk is computed, at least 1), at most
+the leftover's length. Everything is in the policy's normalised action space.
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
+from torch import Tensor
+
+from lerobot_ctvam.flow import Overlap, VelocityFn
+
+Inpainting = Literal["fci", "hard", "rtc", "none"]
+INPAINTING_MODES: tuple[Inpainting, ...] = ("fci", "hard", "rtc", "none")
+
+
+def real_leftover(prev_chunk_left_over: Tensor, batch_size: int) -> Tensor:
+    """(T, d_a) or (B, T, d_a) -> (B, T', d_a) without trailing padding.
+
+    LeRobot's RTC engine pads the leftover with rows of zeros up to the execution horizon when fewer
+    actions are left; a row that is exactly zero in every dimension at the end is that padding (a
+    sampled normalised action is never exactly the mean in every dimension).
+    """
+    prev = prev_chunk_left_over[None] if prev_chunk_left_over.dim() == 2 else prev_chunk_left_over
+    if prev.dim() != 3 or prev.shape[0] not in (1, batch_size):
+        raise ValueError(
+            f"prev_chunk_left_over has shape {tuple(prev_chunk_left_over.shape)}; expected (T, action_dim) or "
+            f"(B={batch_size}, T, action_dim)."
+        )
+    real = (prev != 0).any(dim=0).any(dim=-1).nonzero()
+    length = int(real.max()) + 1 if len(real) else 0
+    return prev[:, :length].expand(batch_size, -1, -1)
+
+
+@dataclass
+class Join:
+    """What the Euler loop applies: an overlap put back after every step, and/or a guided velocity."""
+
+    overlap: Overlap | None = None
+    guidance: Callable[[VelocityFn], VelocityFn] | None = None
+
+
+def rtc_guidance(processor: RTCProcessor, leftover: Tensor, inference_delay: int, execution_horizon: int | None):
+    """LeRobot's RTC guidance around our velocity field.
+
+    LeRobot's flow time runs from 1 (noise) to 0 (data) with v = noise - data; ours runs from 0 to 1 with
+    v = data - noise. So its time is 1 - tau and its velocity is minus ours, and its estimate of the clean
+    chunk x_t - time v equals ours, A_tau + (1 - tau) v.
+    """
+
+    def guide(velocity: VelocityFn) -> VelocityFn:
+        def guided(a: Tensor, tau: Tensor) -> Tensor:
+            def lerobot_velocity(x: Tensor) -> Tensor:
+                with torch.no_grad():  # RTC's correction is taken with v held fixed, as LeRobot's policies do
+                    return -velocity(x, tau)
+
+            time = 1.0 - float(tau[0])
+            return -processor.denoise_step(a, leftover, inference_delay, time, lerobot_velocity, execution_horizon)
+
+        return guided
+
+    return guide
+
+
+def join_for(
+    mode: Inpainting,
+    prev_chunk_left_over: Tensor | None,
+    noise: Tensor,
+    inference_delay: int | None,
+    execution_horizon: int | None,
+    rtc_processor: RTCProcessor,
+) -> Join:
+    """The join of ``prev_chunk_left_over`` into a chunk sampled from ``noise`` (B, H, d_a)."""
+    if mode not in INPAINTING_MODES:
+        raise ValueError(f"Unknown inpainting {mode!r}; choose from {list(INPAINTING_MODES)}.")
+    if prev_chunk_left_over is None or mode == "none":
+        return Join()
+    batch_size, chunk_size, action_dim = noise.shape
+    leftover = real_leftover(prev_chunk_left_over.to(noise.device, noise.dtype), batch_size)
+    if leftover.shape[-1] != action_dim:
+        raise ValueError(f"prev_chunk_left_over has {leftover.shape[-1]} action dims; the policy has {action_dim}.")
+    if leftover.shape[1] == 0:
+        return Join()
+    delay = leftover.shape[1] if inference_delay is None else inference_delay
+    if mode == "rtc":
+        return Join(guidance=rtc_guidance(rtc_processor, leftover, delay, execution_horizon))
+    k = min(max(delay, 1), leftover.shape[1], chunk_size)
+    return Join(overlap=Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode=mode))

@@ -1,0 +1,86 @@
+"""--robot.type=fetch_sim: the Fetch suite as a LeRobot robot, alone and under lerobot-rollout (sync and RTC)."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot.robots.utils import make_robot_from_config
+
+from conftest import write_fetch_checkpoint
+from lerobot_ctvam.envs.config_fetch_sim import FetchSimConfig
+from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES
+
+ROLLOUT = str(Path(sys.executable).with_name("lerobot-rollout"))
+IMAGE = 32
+COMMAND = dict.fromkeys(ROBOT_ACTION_NAMES, 0.0)
+
+
+def make_robot(tmp_path, **overrides):
+    config = FetchSimConfig(image_size=IMAGE, calibration_dir=tmp_path / "calibration", **overrides)
+    return make_robot_from_config(config)  # LeRobot's own lookup of a plugin robot
+
+
+@pytest.mark.timeout(120)
+def test_the_sim_keeps_real_time_and_runs_episodes_back_to_back(tmp_path):
+    robot = make_robot(tmp_path, episode_length=10, results_path=tmp_path / "results.json")
+    robot.connect()
+    obs = robot.get_observation()
+    assert list(obs) == [*ROBOT_STATE_NAMES, "external", "gripper"] == list(robot.observation_features)
+    assert obs["external"].shape == obs["gripper"].shape == (IMAGE, IMAGE, 3) and obs["external"].dtype == np.uint8
+    start_z = obs["grip_z.pos"]
+    for _ in range(3):
+        assert robot.send_action({**COMMAND, "z.vel": 1.0}) == {**COMMAND, "z.vel": 1.0}
+    assert robot.get_observation()["grip_z.pos"] > start_z + 0.05  # 3 steps up at 5 cm per step, less lag
+    time.sleep(0.4)  # 10 periods without a command: the arm holds while the sim goes on
+    robot.get_observation()
+    for _ in range(15):
+        robot.send_action({**COMMAND, "x.vel": 5.0})  # clipped to Fetch's [-1, 1]
+    robot.disconnect()
+    results = json.loads((tmp_path / "results.json").read_text())
+    episodes = results["episodes"]
+    assert [e["seed"] for e in episodes] == list(range(len(episodes))) and len(episodes) >= 2
+    assert episodes[0]["steps"] == 10 and episodes[0]["held_steps"] >= 5
+    assert results["summary"]["episodes"] == len(episodes) and results["summary"]["steps"] == 10 * len(episodes)
+
+
+def test_bad_commands_are_refused(tmp_path):
+    robot = make_robot(tmp_path)
+    robot.connect()
+    try:
+        with pytest.raises(KeyError, match="return_to_initial_position=false"):
+            robot.send_action({"grip_x.pos": 1.3, "grip_y.pos": 0.7})  # LeRobot's return-to-home
+        with pytest.raises(KeyError, match="gripper.pos"):
+            robot.send_action({"x.vel": 0.0, "y.vel": 0.0, "z.vel": 0.0})
+        with pytest.raises(ValueError, match="non-finite"):
+            robot.send_action({**COMMAND, "x.vel": float("nan")})
+    finally:
+        robot.disconnect()
+    with pytest.raises(ValueError, match="one task"):
+        FetchSimConfig(task="reach,push")
+
+
+@pytest.mark.timeout(300)
+# Every inpainting is checked against the engine's call shape in test_rtc.py; here the processes run end to end.
+@pytest.mark.parametrize("inference,inpainting", [("sync", "fci"), ("rtc", "fci"), ("rtc", "rtc")])
+def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference, inpainting):
+    checkpoint = write_fetch_checkpoint(tmp_path / "ckpt", task="push")
+    results = tmp_path / "results.json"
+    run = subprocess.run(
+        [
+            ROLLOUT, "--robot.type=fetch_sim", f"--robot.image_size={IMAGE}", "--robot.episode_length=8",
+            f"--robot.results_path={results}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
+            f"--policy.path={checkpoint}", f"--policy.inpainting={inpainting}", f"--inference.type={inference}",
+            "--task=push the block to the red target", "--fps=10", "--duration=3", "--device=cpu",
+            "--return_to_initial_position=false", "--play_sounds=false",
+        ],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert f"Creating inference engine: {inference}" in run.stderr
+    assert "inference error" not in run.stderr, run.stderr[-3000:]
+    summary = json.loads(results.read_text())["summary"]
+    assert summary["episodes"] >= 1 and summary["steps"] > summary["held_steps"]  # the policy's commands moved it
