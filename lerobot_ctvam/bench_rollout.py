@@ -2,9 +2,10 @@
 with every inpainting, on the same seeds (``ctvam-bench rollout``).
 
 Each run is ``lerobot-rollout --robot.type=fetch_sim`` for ``--duration`` seconds; the robot runs episodes
-back to back from ``--seed`` and writes their outcomes. The sim keeps wall-clock time (a period without
-a command holds the arm), so the share of held steps is the exposed stall, and commands/s the effective
-control frequency. A higher ``--fps`` makes the same inference latency span more control periods.
+back to back from ``--seed`` and writes their outcomes. The sim keeps robot time (a period without a
+command holds the arm), so the share of held steps is the exposed stall, and the commanded share of the
+control rate the effective frequency. More Euler steps (``--num_inference_steps``) slow the same trained
+policy down, so that its latency spans several control periods.
 """
 
 import json
@@ -26,21 +27,23 @@ MODES = {
 }
 
 
-def run_rollout(args, fps: int, mode: str, out: Path) -> dict:
+def run_rollout(args, euler_steps: int, mode: str, out: Path) -> dict:
     inference, inpainting = MODES[mode]
-    results = out / f"fps{fps}_{inference}_{inpainting}.json"
+    name = f"{args.robot_task}_euler{euler_steps}_{inference}_{inpainting}"
+    results = out / f"{name}.json"
     if not results.exists():  # resumable
         _run(
             [
                 str(Path(sys.executable).with_name("lerobot-rollout")), "--robot.type=fetch_sim",
-                f"--robot.task={args.robot_task}", f"--robot.seed={args.seed}", f"--robot.fps={fps}",
+                f"--robot.task={args.robot_task}", f"--robot.seed={args.seed}", f"--robot.fps={args.fps}",
                 f"--robot.image_size={args.image_size}", f"--robot.results_path={results}",
                 f"--policy.path={args.policy_path}", f"--policy.inpainting={inpainting}",
-                f"--inference.type={inference}", f"--task={args.task}", f"--fps={fps}",
+                f"--policy.num_inference_steps={euler_steps}", f"--inference.type={inference}", f"--task={args.task}",
+                f"--fps={args.fps}",
                 f"--duration={args.duration}", "--device=cpu", "--return_to_initial_position=false",
                 "--play_sounds=false",
             ],
-            out / f"fps{fps}_{inference}_{inpainting}.log",
+            out / f"{name}.log",
         )  # fmt: skip
     return json.loads(results.read_text())["summary"]
 
@@ -48,22 +51,21 @@ def run_rollout(args, fps: int, mode: str, out: Path) -> dict:
 def bench_rollout(args) -> str:
     out = Path(args.output_dir) / "rollout"
     out.mkdir(parents=True, exist_ok=True)
-    runs = [(fps, mode) for fps in args.fps for mode in MODES]
+    runs = [(steps, mode) for steps in args.num_inference_steps for mode in MODES]
     rows = [
-        "| fps | mode | success [95% CI] | held steps % | commands/s | action jump mean/max |",
+        "| Euler steps | mode | success [95% CI] | held steps % | commands Hz | action jump mean/max |",
         "|---|---|---|---|---|---|",
     ]
-    for fps, mode in tqdm(runs, desc="rollout", unit="run"):
-        s = run_rollout(args, fps, mode, out)
+    for euler_steps, mode in tqdm(runs, desc="rollout", unit="run"):
+        s = run_rollout(args, euler_steps, mode, out)
         held = 100 * s["held_steps"] / max(s["steps"], 1)
         jumps = f"{s['action_jump_mean']:.3f}/{s['action_jump_max']:.3f}" if s["action_jump_mean"] is not None else "-"
         success = format_success(s["successes"], s["episodes"]) if s["episodes"] else "no episode finished"
         rows.append(
-            f"| {fps} | {mode} | {success} | {held:.1f} | "
-            f"{s['commands_per_s']:.1f} | {jumps} |"
+            f"| {euler_steps} | {mode} | {success} | {held:.1f} | {s['commands_hz'] or 0:.1f} | {jumps} |"
         )
     return (
-        f"`{args.robot_task}` from seed {args.seed}, {args.duration:.0f} s per run (episodes run back to back; "
+        f"`{args.robot_task}` at {args.fps} Hz from seed {args.seed}, {args.duration:.0f} s per run (episodes back to back; "
         "solved starts are drawn again). Held steps: control periods without a command (the exposed stall). "
         "Action jump: the largest change of a command over one step (max norm, actions in [-1, 1]).\n\n"
         + "\n".join(rows)
@@ -75,7 +77,8 @@ def add_rollout_args(sub) -> None:
     p.add_argument("--policy.path", dest="policy_path", required=True, help="a CT-VAM checkpoint trained on the Fetch suite")
     p.add_argument("--robot.task", dest="robot_task", default="reach", help="the Fetch task the simulated robot runs")
     p.add_argument("--task", default="reach the red target", help="the task sentence given to the policy")
-    p.add_argument("--fps", type=int, nargs="+", default=[25, 100], help="control rates (the sim keeps wall time)")
+    p.add_argument("--fps", type=int, default=25, help="the control rate (Fetch's is 25 Hz)")
+    p.add_argument("--num_inference_steps", type=int, nargs="+", default=[8, 64], help="Euler steps: more is slower")
     p.add_argument("--duration", type=float, default=60.0, help="seconds per run")
     p.add_argument("--seed", type=int, default=1000, help="first episode's seed (beyond the recorded ones)")
     p.add_argument("--image_size", type=int, default=96, help="camera frames, as the policy was trained on")

@@ -26,7 +26,7 @@ def make_robot(tmp_path, **overrides):
 
 @pytest.mark.timeout(120)
 def test_the_sim_keeps_real_time_and_runs_episodes_back_to_back(tmp_path):
-    robot = make_robot(tmp_path, episode_length=10, results_path=tmp_path / "results.json")
+    robot = make_robot(tmp_path, episode_length=10, reset_pause_s=0.0, results_path=tmp_path / "results.json")
     robot.connect()
     obs = robot.get_observation()
     assert list(obs) == [*ROBOT_STATE_NAMES, "external", "gripper"] == list(robot.observation_features)
@@ -45,6 +45,18 @@ def test_the_sim_keeps_real_time_and_runs_episodes_back_to_back(tmp_path):
     assert [e["seed"] for e in episodes] == list(range(len(episodes))) and len(episodes) >= 2
     assert episodes[0]["steps"] == 10 and episodes[0]["held_steps"] >= 5
     assert results["summary"]["episodes"] == len(episodes) and results["summary"]["steps"] == 10 * len(episodes)
+
+
+def test_commands_are_ignored_while_the_scene_is_reset(tmp_path):
+    robot = make_robot(tmp_path, episode_length=2, reset_pause_s=0.3)
+    robot.connect()
+    for _ in range(5):  # two finish episode 1, three come during the pause
+        robot.send_action(COMMAND)
+    time.sleep(0.35)
+    for _ in range(2):
+        robot.send_action(COMMAND)
+    robot.disconnect()
+    assert [(e["seed"], e["steps"], e["held_steps"]) for e in robot.episodes] == [(0, 2, 0), (1, 2, 0)]
 
 
 def test_bad_commands_are_refused(tmp_path):

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import grpc
 import pytest
@@ -120,8 +121,8 @@ def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp
     port = free_port()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     serve = subprocess.Popen(
-        [sys.executable, "-m", "lerobot_ctvam.serve", "--host=127.0.0.1", f"--port={port}", "--fps=25"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        [str(Path(sys.executable).with_name("ctvam-serve")), "--host=127.0.0.1", f"--port={port}", "--fps=25"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,  # LeRobot logs to ./logs
     )  # fmt: skip
     results = tmp_path / "results.json"
     client = subprocess.Popen(
@@ -132,7 +133,7 @@ def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp
             "--policy_type=ctvam", f"--pretrained_name_or_path={checkpoint}", "--policy_device=cpu",
             "--actions_per_chunk=8", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only", "--fps=25",
         ],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,
     )  # fmt: skip
     log = []
     try:

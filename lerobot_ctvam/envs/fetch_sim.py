@@ -2,9 +2,10 @@
 
 It keeps time like a real arm: from the first command on, the sim advances one control step per period
 of wall time whether or not an action came. A period without an action holds the arm (no motion, the last gripper command), so an
-inference that stalls costs the episode time, as it would on hardware. Episodes run back to back, each
-from the next seed (solved starts drawn again, as in the suite); their outcomes are logged, and written
-as JSON at disconnect when `results_path` is set.
+inference that stalls costs the episode time, as it would on hardware. Episodes follow one another, each
+from the next seed (solved starts drawn again, as in the suite), with a pause between them in which
+commands are ignored (`reset_pause_s`); their outcomes are logged, and written as JSON at disconnect
+when `results_path` is set.
 """
 
 import json
@@ -99,7 +100,9 @@ class FetchSim(Robot):
         if not np.isfinite(command).all():
             raise ValueError(f"fetch_sim got a non-finite action {action}.")
         if self._last_step_s is None:
-            self._last_step_s = self._episode["started_s"] = time.perf_counter() - self.period_s
+            self._last_step_s = time.perf_counter() - self.period_s
+        if self._in_reset_pause():
+            return dict(zip(ROBOT_ACTION_NAMES, command.tolist(), strict=True))  # ignored: the scene is being reset
         self._hold_missed_periods()
         early_s = self._last_step_s + self.period_s - time.perf_counter()
         if early_s > 0:  # a command comes at most once per period, as a real controller takes it
@@ -134,20 +137,32 @@ class FetchSim(Robot):
             "held_steps": sum(e["held_steps"] for e in done),
             "action_jump_mean": float(np.mean(jumps)) if jumps else None,
             "action_jump_max": float(np.max(jumps)) if jumps else None,
-            "commands_per_s": sum(e["steps"] - e["held_steps"] for e in done) / max(sum(e["wall_s"] for e in done), 1e-9),
+            "commands_hz": self.config.fps * (steps - sum(e["held_steps"] for e in done)) / steps if steps else None,
         }
 
     def _start_episode(self, seed: int) -> None:
+        started = time.perf_counter()
         self._observation, info = self._env.reset(seed=seed)
+        if self._last_step_s is not None:  # the reset takes no robot time either
+            self._last_step_s += time.perf_counter() - started
         self._episode = {
             "seed": seed, "success": False, "steps": 0, "held_steps": 0, "action_jumps": [],
-            "resampled_starts": info["resampled_starts"], "started_s": time.perf_counter(),
+            "resampled_starts": info["resampled_starts"],
         }  # fmt: skip
         self._gripper = 0.0
         self._last_command: np.ndarray | None = None
+        self._paused_until = time.perf_counter() + (self.config.reset_pause_s if self.episodes else 0.0)
+
+    def _in_reset_pause(self) -> bool:
+        """True while the scene is being reset after an episode; the robot clock restarts when it ends."""
+        if time.perf_counter() >= self._paused_until:
+            self._last_step_s = max(self._last_step_s, self._paused_until)
+            return False
+        self._last_step_s = time.perf_counter()
+        return True
 
     def _hold_missed_periods(self) -> None:
-        if self._last_step_s is None:  # the clock starts with the first command (start-up costs no steps)
+        if self._last_step_s is None or self._in_reset_pause():  # the clock starts with the first command
             return
         # Counted once, so a sim step slower than a period cannot keep this catching up forever.
         missed = int((time.perf_counter() - self._last_step_s) / self.period_s - (MISSED_PERIOD - 1))
@@ -160,13 +175,15 @@ class FetchSim(Robot):
             if self._last_command is not None:
                 episode["action_jumps"].append(float(np.abs(command - self._last_command).max()))
             self._last_command, self._gripper = command, float(command[3])
+        started = time.perf_counter()
         self._observation, _, terminated, truncated, info = self._env.step(command)
-        self._last_step_s = self._last_step_s + self.period_s if held else time.perf_counter()
+        # Robot time leaves out the sim's own stepping and rendering (tens of ms on a CPU renderer).
+        done = time.perf_counter()
+        self._last_step_s = self._last_step_s + self.period_s + (done - started) if held else done
         episode["steps"] += 1
         episode["held_steps"] += held
         if terminated or truncated:
             episode["success"] = bool(info["is_success"])
-            episode["wall_s"] = time.perf_counter() - episode.pop("started_s")
             self.episodes.append(episode)
             logger.info(
                 "fetch_sim episode %d (seed %d): %s in %d steps",
