@@ -18,6 +18,7 @@ copies the plots next to it.
 import argparse
 import platform
 import re
+import shlex
 import shutil
 import statistics
 import sys
@@ -344,7 +345,7 @@ def main() -> None:
     else:
         table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", out / "img")
     print(table)
-    written = publish(args.bench, "ctvam-bench " + " ".join(sys.argv[1:]), table, out, args.docs)
+    written = publish(args.bench, "ctvam-bench " + shlex.join(sys.argv[1:]), table, out, args.docs)
     print("\nwritten: " + ", ".join(map(str, written)))
 
 

@@ -2,7 +2,7 @@
 with every inpainting, on the same seeds (``ctvam-bench rollout``).
 
 Each run is ``lerobot-rollout --robot.type=fetch_sim`` for ``--duration`` seconds; the robot runs episodes
-back to back from ``--seed`` and writes their outcomes. The sim keeps robot time (a period without a
+one after another from ``--seed`` and writes their outcomes. The sim keeps robot time (a period without a
 command holds the arm), so the share of held steps is the exposed stall, and the commanded share of the
 control rate the effective frequency. More Euler steps (``--num_inference_steps``) slow the same trained
 policy down, so that its latency spans several control periods.
@@ -65,8 +65,8 @@ def bench_rollout(args) -> str:
             f"| {euler_steps} | {mode} | {success} | {held:.1f} | {s['commands_hz'] or 0:.1f} | {jumps} |"
         )
     return (
-        f"`{args.robot_task}` at {args.fps} Hz from seed {args.seed}, {args.duration:.0f} s per run (episodes back to back; "
-        "solved starts are drawn again). Held steps: control periods without a command (the exposed stall). "
+        f"`{args.robot_task}` at {args.fps} Hz from seed {args.seed}, {args.duration:.0f} s per run (episodes one after "
+        "another with fetch_sim's reset pause; solved starts are drawn again). Held steps: control periods without a command (the exposed stall). "
         "Action jump: the largest change of a command over one step (max norm, actions in [-1, 1]).\n\n"
         + "\n".join(rows)
     )

@@ -1,6 +1,7 @@
 """--robot.type=fetch_sim: the Fetch suite as a LeRobot robot, alone and under lerobot-rollout (sync and RTC)."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -89,7 +90,7 @@ def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference
             "--task=push the block to the red target", "--fps=10", "--duration=3", "--device=cpu",
             "--return_to_initial_position=false", "--play_sounds=false",
         ],
-        capture_output=True, text=True, timeout=240,
+        capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
     assert f"Creating inference engine: {inference}" in run.stderr

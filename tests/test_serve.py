@@ -119,7 +119,8 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(tmp_path, ch
 @pytest.mark.timeout(240)
 def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp_path, checkpoint):
     port = free_port()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # One torch thread each: two processes with two intra-op threads on two cores take seconds per chunk.
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     serve = subprocess.Popen(
         [str(Path(sys.executable).with_name("ctvam-serve")), "--host=127.0.0.1", f"--port={port}", "--fps=25"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,  # LeRobot logs to ./logs
