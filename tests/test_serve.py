@@ -27,6 +27,12 @@ IMAGE = 32
 TASK = "push the block to the red target"
 
 
+def default_sigint() -> None:
+    """Child processes inherit an ignored SIGINT (something earlier in the suite's process ignores it), and
+    Python then installs no KeyboardInterrupt handler: give them the default, as a terminal would."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -124,6 +130,7 @@ def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp
     serve = subprocess.Popen(
         [str(Path(sys.executable).with_name("ctvam-serve")), "--host=127.0.0.1", f"--port={port}", "--fps=25"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,  # LeRobot logs to ./logs
+        preexec_fn=default_sigint,
     )  # fmt: skip
     results = tmp_path / "results.json"
     client = subprocess.Popen(
@@ -134,7 +141,7 @@ def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp
             "--policy_type=ctvam", f"--pretrained_name_or_path={checkpoint}", "--policy_device=cpu",
             "--actions_per_chunk=8", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only", "--fps=25",
         ],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path, preexec_fn=default_sigint,
     )  # fmt: skip
     log = []
     try:
