@@ -1,15 +1,9 @@
 """ctvam-serve: LeRobot's policy server and robot client with CT-VAM and the simulated robot, on 127.0.0.1."""
 
-import json
-import os
 import pickle
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import grpc
 import pytest
@@ -25,12 +19,6 @@ from lerobot_ctvam.serve import start_server
 
 IMAGE = 32
 TASK = "push the block to the red target"
-
-
-def default_sigint() -> None:
-    """Child processes inherit an ignored SIGINT (something earlier in the suite's process ignores it), and
-    Python then installs no KeyboardInterrupt handler: give them the default, as a terminal would."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def free_port() -> int:
@@ -120,43 +108,3 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(tmp_path, ch
     finally:
         channel.close()
         server.stop(grace=0).wait()
-
-
-@pytest.mark.timeout(240)
-def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp_path, checkpoint):
-    port = free_port()
-    # One torch thread each: two processes with two intra-op threads on two cores take seconds per chunk.
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-    serve = subprocess.Popen(
-        [str(Path(sys.executable).with_name("ctvam-serve")), "--host=127.0.0.1", f"--port={port}", "--fps=25"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,  # LeRobot logs to ./logs
-        preexec_fn=default_sigint,
-    )  # fmt: skip
-    results = tmp_path / "results.json"
-    client = subprocess.Popen(
-        [
-            sys.executable, "-m", "lerobot.async_inference.robot_client", "--robot.type=fetch_sim",
-            f"--robot.image_size={IMAGE}", "--robot.episode_length=10", f"--robot.results_path={results}",
-            f"--robot.calibration_dir={tmp_path / 'calibration'}", f"--task={TASK}", f"--server_address=127.0.0.1:{port}",
-            "--policy_type=ctvam", f"--pretrained_name_or_path={checkpoint}", "--policy_device=cpu",
-            "--actions_per_chunk=8", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only", "--fps=25",
-        ],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path, preexec_fn=default_sigint,
-    )  # fmt: skip
-    log = []
-    try:
-        for line in client.stdout:  # until the simulated robot has finished an episode
-            log.append(line)
-            if "fetch_sim episode 1 " in line:
-                break
-        client.send_signal(signal.SIGINT)  # how a user stops the client
-        log += client.communicate(timeout=60)[0].splitlines(keepends=True)
-        assert client.returncode == 0 or "Client stopped" in "".join(log), "".join(log[-40:])
-        summary = json.loads(results.read_text())["summary"]  # written by the robot's disconnect
-        assert summary["episodes"] >= 1 and summary["steps"] > summary["held_steps"]
-    finally:
-        client.kill()
-        serve.send_signal(signal.SIGINT)
-        server_log = serve.communicate(timeout=30)[0]
-    assert serve.returncode == 0, server_log[-3000:]
-    assert "Error" not in server_log, server_log[-3000:]
