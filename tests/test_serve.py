@@ -1,9 +1,15 @@
 """ctvam-serve: LeRobot's policy server and robot client with CT-VAM and the simulated robot, on 127.0.0.1."""
 
+import json
+import os
 import pickle
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import grpc
 import pytest
@@ -19,6 +25,19 @@ from lerobot_ctvam.serve import start_server
 
 IMAGE = 32
 TASK = "push the block to the red target"
+
+
+def default_sigint() -> None:
+    """A child of a process that ignores SIGINT (a CI runner, a background shell) inherits the ignore, and
+    Python then installs no KeyboardInterrupt handler: give it the default, as a terminal would."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def wait_for_line(path: Path, text: str, process: subprocess.Popen, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in path.read_text():
+        assert process.poll() is None and time.monotonic() < deadline, path.read_text()[-3000:]
+        time.sleep(0.2)
 
 
 def free_port() -> int:
@@ -108,3 +127,51 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(tmp_path, ch
     finally:
         channel.close()
         server.stop(grace=0).wait()
+
+
+@pytest.mark.timeout(240)
+def test_ctvam_serve_and_lerobot_s_robot_client_run_an_episode_and_shut_down(tmp_path, checkpoint):
+    port = free_port()
+    # One torch thread each: two processes with two intra-op threads on two cores take seconds per chunk.
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    server_log = tmp_path / "server.log"
+    with server_log.open("w") as out:
+        serve = subprocess.Popen(
+            [str(Path(sys.executable).with_name("ctvam-serve")), "--host=127.0.0.1", f"--port={port}", "--fps=25"],
+            stdout=out, stderr=subprocess.STDOUT, env=env, cwd=tmp_path, preexec_fn=default_sigint,  # logs to ./logs
+        )  # fmt: skip
+    results = tmp_path / "results.json"
+    client = None
+    try:
+        # LeRobot's client gives up (exit code 0) when no server answers yet: start it once the server listens.
+        wait_for_line(server_log, "CT-VAM policy server listening", serve, timeout_s=120)
+        client = subprocess.Popen(
+            [
+                sys.executable, "-m", "lerobot.async_inference.robot_client", "--robot.type=fetch_sim",
+                f"--robot.image_size={IMAGE}", "--robot.episode_length=10", f"--robot.results_path={results}",
+                f"--robot.calibration_dir={tmp_path / 'calibration'}", f"--task={TASK}",
+                f"--server_address=127.0.0.1:{port}", "--policy_type=ctvam", f"--pretrained_name_or_path={checkpoint}",
+                "--policy_device=cpu", "--actions_per_chunk=8", "--chunk_size_threshold=0.5",
+                "--aggregate_fn_name=latest_only", "--fps=25",
+            ],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path,
+            preexec_fn=default_sigint,
+        )  # fmt: skip
+        log = []
+        for line in client.stdout:  # until the simulated robot has finished an episode
+            log.append(line)
+            if "fetch_sim episode 1 " in line:
+                break
+        assert "fetch_sim episode 1 " in "".join(log), "".join(log[-40:])
+        client.send_signal(signal.SIGINT)  # how a user stops the client
+        log += client.communicate(timeout=60)[0].splitlines(keepends=True)
+        assert "Client stopped" in "".join(log), "".join(log[-40:])
+        summary = json.loads(results.read_text())["summary"]  # written by the robot's disconnect
+        assert summary["episodes"] >= 1 and summary["steps"] > summary["held_steps"]
+    finally:
+        if client is not None:
+            client.kill()
+        serve.send_signal(signal.SIGINT)
+        serve.wait(timeout=30)
+    assert serve.returncode == 0, server_log.read_text()[-3000:]
+    assert "Error" not in server_log.read_text(), server_log.read_text()[-3000:]
