@@ -16,8 +16,10 @@ copies the plots next to it.
 """
 
 import argparse
+import multiprocessing
 import platform
 import re
+import resource
 import shlex
 import shutil
 import statistics
@@ -25,6 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import torch
@@ -79,7 +82,7 @@ def make_policy(name: str, image: int, tmp: Path):
         preset = "paper" if "paper" in name else "small"
         cfg = make_policy_config(
             "ctvam", preset=preset, image_size=image, tasks=[f"task {i}" for i in range(N_TASKS)],
-            inference_autocast_bf16="bf16" in name, **common,
+            inference_autocast_bf16=name.endswith("bf16 autocast"), inference_backend=backend_of(name), **common,
         )
     elif name == "diffusion":  # DDIM with 8 sampling steps, as the paper compares
         cfg = make_policy_config(
@@ -161,41 +164,92 @@ def p95(values: list[float]) -> float:
 
 LATENCY_ROWS = [
     ("ctvam paper", 224),
-    ("ctvam paper bf16", 224),
+    ("ctvam paper openvino", 224),
+    ("ctvam paper openvino_bf16", 224),
+    ("ctvam paper bf16 autocast", 224),
     ("ctvam paper, K/V recomputed every step", 224),
     ("ctvam small", 96),
-    ("ctvam small bf16", 96),
+    ("ctvam small openvino", 96),
     ("diffusion", 224),
     ("act", 224),
     ("multi_task_dit", 224),
 ]
 
 
+def backend_of(name: str) -> str:
+    return next((b for b in ("openvino_bf16", "openvino") if name.endswith(b)), "torch")
+
+
+def latency_row(name: str, image: int, repeats: int) -> dict:
+    """One row, measured in a fresh process (`bench_latency` runs each so), so peak RSS is the row's own."""
+    with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
+        start = time.perf_counter()
+        policy = make_policy(name.split(",")[0] if name.startswith("ctvam") else name, image, Path(tmp))
+        batch = make_batch(policy, image, 1, train=False)
+        fn = predict_fn(name, policy, batch)
+        try:
+            fn()  # the first chunk converts and compiles where the backend does
+        except RuntimeError as error:  # e.g. openvino_bf16 on a CPU without bf16 units
+            return {"name": name, "image": image, "error": str(error).split(";")[0]}
+        startup = time.perf_counter() - start
+        times = timed(fn, repeats)
+        row = {"name": name, "image": image, "times": times, "startup_s": startup}
+        row["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        row["params"] = sum(p.numel() for p in policy.parameters()) / 1e6
+        row["horizon"] = getattr(policy.config, "chunk_size", None) or policy.config.horizon
+        backend = backend_of(name)
+        if backend != "torch":  # the same weights and noise in eager torch: FLOPs and the parity
+            noise = uniform_noise((1, policy.config.chunk_size, ACTION_DIM))
+            policy.reset()
+            fast = policy.predict_action_chunk(dict(batch), noise=noise.clone())
+            policy.config.inference_backend = "torch"
+            policy.reset()
+            eager = policy.predict_action_chunk(dict(batch), noise=noise.clone())
+            row["max_abs"] = (fast - eager).abs().max().item()
+        row["gflop"] = flops_of(fn) / 1e9
+    return row
+
+
 def bench_latency(repeats: int, img_dir: Path) -> str:
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     lines = [
         f"Matmul peak measured in the same run (2048 x 2048): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s.",
+        "Each row runs in a fresh process: start-up is building the policy plus its first chunk (OpenVINO's",
+        "conversion and compilation included), peak RSS that process's. Max abs: the normalised chunk against",
+        "eager torch fp32 on the same weights and noise.",
         "",
-        "| policy | images | params | chunk | median ms | p95 ms | GFLOP/chunk | GFLOP/s | % of peak |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| policy | backend | images | params | chunk | median ms | p95 ms | GFLOP/chunk | GFLOP/s | % of peak "
+        "| start-up s | peak RSS MiB | max abs vs eager |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    bars = []
-    with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
-        for name, image in tqdm(LATENCY_ROWS, desc="latency"):
-            base = name.split(",")[0].replace(" bf16", "")
-            policy = make_policy(base if not name.startswith("ctvam") else name, image, Path(tmp))
-            fn = predict_fn(name, policy, make_batch(policy, image, 1, train=False))
-            times = timed(fn, repeats)
-            gflop = flops_of(fn) / 1e9
-            med = statistics.median(times)
-            peak = peak16 if "bf16" in name else peak32
-            params = sum(p.numel() for p in policy.parameters()) / 1e6
-            horizon = getattr(policy.config, "chunk_size", None) or policy.config.horizon
-            lines.append(
-                f"| {name} | 2 x {image} px | {params:.1f}M | {horizon} | {med * 1e3:.1f} | {p95(times) * 1e3:.1f} "
-                f"| {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% |"
-            )
-            bars.append((f"{name} ({image} px)", med * 1e3, p95(times) * 1e3))
+    bars, medians = [], {}
+    spawn = multiprocessing.get_context("spawn")
+    for name, image in tqdm(LATENCY_ROWS, desc="latency"):
+        with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as pool:
+            row = pool.submit(latency_row, name, image, repeats).result()
+        backend = backend_of(name)
+        if "error" in row:
+            lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {row['error']} | | | | | | | |")
+            continue
+        med, gflop = statistics.median(row["times"]), row["gflop"]
+        peak = peak16 if "bf16" in name else peak32
+        parity = f"{row['max_abs']:.1e}" if "max_abs" in row else ""
+        lines.append(
+            f"| {name} | {backend} | 2 x {image} px | {row['params']:.1f}M | {row['horizon']} | {med * 1e3:.1f} "
+            f"| {p95(row['times']) * 1e3:.1f} | {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% "
+            f"| {row['startup_s']:.1f} | {row['rss_mib']:.0f} | {parity} |"
+        )
+        bars.append((f"{name} ({image} px)", med * 1e3, p95(row["times"]) * 1e3))
+        medians[name] = med
+    paper = {n: m for n, m in medians.items() if n.startswith("ctvam paper") and "recomputed" not in n}
+    if paper and "act" in medians and "diffusion" in medians:
+        fastest = min(paper, key=paper.get)
+        lines += [
+            "",
+            f"Fastest paper-preset path: {fastest}, {paper[fastest] * 1e3:.1f} ms per chunk = "
+            f"{paper[fastest] / medians['act']:.2f} x ACT, {paper[fastest] / medians['diffusion']:.2f} x Diffusion "
+            "(8 DDIM steps), same run.",
+        ]
     plot_latency(bars, img_dir / "latency.png", "Per-chunk inference latency, batch 1, CPU")
     lines += ["", "![Per-chunk latency](img/latency.png)"]
     return "\n".join(lines)

@@ -125,6 +125,10 @@ class CTVAMConfig(PreTrainedConfig):
             integer offset of up to this many pixels (replicate-padded; DrQ's random shift). 0 disables it.
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
+        inference_backend: what runs sampling at inference: "torch" (this module), "openvino" (OpenVINO's CPU
+            plugin, fp32; converted from the loaded weights on the first chunk, once per input shape) or
+            "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as AMX); measured in
+            docs/benchmarks.md. Training always runs in torch.
         inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
             leftover actions to the new chunk (LeRobot's RTC engine, the policy server, ctvam-eval-async):
             "fci" (kept on the flow path, exact at tau = 1), "hard" (clamped), "rtc" (LeRobot's RTC
@@ -192,6 +196,7 @@ class CTVAMConfig(PreTrainedConfig):
     num_inference_steps: int = 8
     do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
+    inference_backend: Literal["torch", "openvino", "openvino_bf16"] = "torch"
     inpainting: Inpainting = "fci"
     rtc_config: RTCConfig | None = None  # set by lerobot-rollout --inference.type=rtc (--inference.rtc.*)
 
@@ -246,6 +251,19 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(f"Need 0 <= tau_min < tau_max <= 1, got {self.tau_min}, {self.tau_max}.")
         if self.inpainting not in INPAINTING_MODES:
             raise ValueError(f"inpainting must be one of {list(INPAINTING_MODES)}, got {self.inpainting!r}.")
+        if self.inference_backend not in ("torch", "openvino", "openvino_bf16"):
+            raise ValueError(
+                f"inference_backend must be 'torch', 'openvino' or 'openvino_bf16', got {self.inference_backend!r}."
+            )
+        if self.inference_backend != "torch" and (self.device or "cpu") != "cpu":
+            raise ValueError(
+                f"inference_backend={self.inference_backend!r} runs on the CPU; got device={self.device!r} "
+                "(use inference_backend='torch' on an accelerator)."
+            )
+        if self.inference_backend != "torch" and self.inference_autocast_bf16:
+            raise ValueError(
+                "inference_autocast_bf16 is torch's autocast; with OpenVINO choose inference_backend='openvino_bf16'."
+            )
         if self.num_inference_steps < 1:
             raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
         if self.freeze_backbone and self.vision_backbone is None:

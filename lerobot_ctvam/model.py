@@ -2,6 +2,7 @@
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from lerobot.policies.act.modeling_act import ACTSinusoidalPositionEmbedding2d
@@ -31,6 +32,14 @@ class Observation:
     wrist: Tensor | None  # (B, T, 3, S, S); None for a one-camera setup (primary is then also the query)
     state: Tensor  # (B, T, d_s)
     task_id: Tensor  # (B,) long
+
+
+class Runtime(Protocol):
+    """What runs the two parts of sampling: this module, or a compiled backend (`openvino_backend`)."""
+
+    def encode(self, obs: Observation) -> list[dict[str, KV]]: ...
+
+    def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor: ...
 
 
 class FlowTimeEmbedding(nn.Module):
@@ -161,8 +170,11 @@ class CTVAM(nn.Module):
             perceived, perceived_token = self.perception(patch_tokens[:, -1].reshape(b, -1, d))
         tokens = tokens.view(b, -1, t, n_layers, n_tok, d)
         primary, wrist = (tokens[:, 0], tokens[:, 1]) if two_views else (tokens[:, 0], tokens[:, 0])
-        fused = self.fusion(wrist.flatten(0, 2), primary.flatten(0, 2)).view(b, t, n_layers, n_tok, d)
-        patches = fused[:, :, :, self.num_prefix_tokens :] + self.obs_step_embed[None, :, None, None]
+        # Only the fused patch tokens enter the memory: the wrist's class and register tokens are not fused
+        # (each query token's fusion is independent of the others, so the patches come out the same).
+        wrist_patches = wrist[..., self.num_prefix_tokens :, :]
+        fused = self.fusion(wrist_patches.flatten(0, 2), primary.flatten(0, 2))
+        patches = fused.view(b, t, n_layers, -1, d) + self.obs_step_embed[None, :, None, None]
         dense_visual = patches.permute(0, 2, 1, 3, 4).flatten(2, 3)  # D_l: (B, L, T*P, d)
         proprio = self.state_encoder(obs.state) + self.obs_step_embed  # S: (B, T, d)
         task = self.task_embed(obs.task_id)[:, None]  # r: (B, 1, d)
@@ -207,18 +219,22 @@ class CTVAM(nn.Module):
         aux = masked_mse(perceived, aux_target, torch.ones_like(aux_target, dtype=torch.bool), reduction)
         return loss + self.config.aux_loss_weight * aux, aux
 
-    def sample(self, obs: Observation, noise: Tensor | None = None, join: Join | None = None) -> Tensor:
+    def sample(
+        self, obs: Observation, noise: Tensor | None = None, join: Join | None = None, runtime: Runtime | None = None
+    ) -> Tensor:
         """Euler sampling of a normalised chunk (B, H, d_a); the memory K/V is computed once for all steps.
 
-        join: how the leftover of the executing chunk enters (`inpainting.join_for`)."""
+        join: how the leftover of the executing chunk enters (`inpainting.join_for`).
+        runtime: what runs `encode` and `velocity` (e.g. `OpenVINOCTVAM`); None: this module."""
         b = obs.state.shape[0]
         if noise is None:
             noise = uniform_noise((b, self.config.chunk_size, self.action_dim), device=obs.state.device)
         join = join or Join()
-        memory = self.encode(obs)
+        runtime = self if runtime is None else runtime
+        memory = runtime.encode(obs)
 
         def velocity(a: Tensor, tau: Tensor) -> Tensor:
-            return self.velocity(a, tau, memory)
+            return runtime.velocity(a, tau, memory)
 
         if join.guidance is not None:
             velocity = join.guidance(velocity)

@@ -21,6 +21,7 @@ from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest
 from lerobot_ctvam.flow import uniform_noise
 from lerobot_ctvam.inpainting import Inpainting, Join, join_for
 from lerobot_ctvam.model import CTVAM, Observation
+from lerobot_ctvam.openvino_backend import PRECISIONS, OpenVINOCTVAM
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
 
 # Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3
@@ -58,15 +59,19 @@ class CTVAMPolicy(PreTrainedPolicy):
         digest = torch.tensor(list(digest_of(self.fingerprint)), dtype=torch.uint8)
         self.register_buffer("fingerprint_digest", digest)
         self.init_rtc_processor()
+        self._openvino: OpenVINOCTVAM | None = None  # inference_backend="openvino*": built on the first chunk
         self.reset()
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         token = _LOADING_CHECKPOINT.set(True)
         try:
-            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+            policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         finally:
             _LOADING_CHECKPOINT.reset(token)
+        if policy.config.inference_backend != "torch":  # convert now, not in a robot's control loop
+            policy.prepare_backend()
+        return policy
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
@@ -239,9 +244,36 @@ class CTVAMPolicy(PreTrainedPolicy):
             return torch.autocast(device_type=torch.device(self.config.device).type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if mode:
+            self._openvino = None  # converted from the weights of its time: training changes them
+        return self
+
+    def _runtime(self) -> OpenVINOCTVAM | None:
+        """The backend that samples (None: the torch module), converted on first use."""
+        if self.config.inference_backend == "torch":
+            return None
+        if self._openvino is None:
+            self._openvino = OpenVINOCTVAM(self.model, PRECISIONS[self.config.inference_backend])
+        return self._openvino
+
+    @torch.no_grad()
+    def prepare_backend(self) -> None:
+        """Convert the inference backend's graphs for one observation (batch 1) ahead of the first chunk."""
+        size, t, cfg = self.config.image_size, self.config.n_obs_steps, self.config
+        image = torch.zeros(1, t, 3, size, size)
+        obs = Observation(
+            primary=image, wrist=image if self.wrist_key else None, state=torch.zeros(1, t, self.state_dim),
+            task_id=torch.zeros(1, dtype=torch.long),
+        )
+        self.eval()
+        self.model.sample(obs, noise=uniform_noise((1, cfg.chunk_size, self.action_dim)), runtime=self._runtime())
+
     def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, join: Join | None = None) -> Tensor:
         with self._autocast():
-            chunk = self.model.sample(self._observation(stacked), noise=noise, join=join).float()
+            chunk = self.model.sample(self._observation(stacked), noise=noise, join=join, runtime=self._runtime())
+            chunk = chunk.float()
         if not torch.isfinite(chunk).all():
             raise ValueError(
                 f"CT-VAM's actions came out NaN or inf: the normalised '{OBS_STATE}' reaches "

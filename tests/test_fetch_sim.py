@@ -78,8 +78,11 @@ def test_bad_commands_are_refused(tmp_path):
 
 @pytest.mark.timeout(300)
 # Every inpainting is checked against the engine's call shape in test_rtc.py; here the processes run end to end.
-@pytest.mark.parametrize("inference,inpainting", [("sync", "fci"), ("rtc", "fci"), ("rtc", "rtc")])
-def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference, inpainting):
+@pytest.mark.parametrize(
+    "inference,inpainting,backend",
+    [("sync", "fci", "torch"), ("rtc", "fci", "torch"), ("rtc", "rtc", "torch"), ("sync", "fci", "openvino")],
+)
+def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference, inpainting, backend):
     checkpoint = write_fetch_checkpoint(tmp_path / "ckpt", task="push")
     results = tmp_path / "results.json"
     run = subprocess.run(
@@ -87,6 +90,7 @@ def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference
             ROLLOUT, "--robot.type=fetch_sim", f"--robot.image_size={IMAGE}", "--robot.episode_length=8",
             f"--robot.results_path={results}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
             f"--policy.path={checkpoint}", f"--policy.inpainting={inpainting}", f"--inference.type={inference}",
+            f"--policy.inference_backend={backend}",
             "--task=push the block to the red target", "--fps=10", "--duration=3", "--device=cpu",
             "--return_to_initial_position=false", "--play_sounds=false",
         ],

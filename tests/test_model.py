@@ -8,6 +8,7 @@ from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from conftest import tiny_batch, tiny_config
 from lerobot_ctvam.flow import euler_sample
+from lerobot_ctvam.fusion import WristQueryFusion
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.param_count import count_parameters, libero_shaped_config
 
@@ -205,3 +206,13 @@ def test_perception_head_learns_its_target_and_runs_without_it():
 def test_aux_target_must_be_a_dataset_vector():
     with pytest.raises(ValueError, match="aux_target_key"):
         CTVAMPolicy(tiny_config(aux_target_key=OBS_ENV_STATE))
+
+
+def test_fusing_only_the_wrist_patches_gives_the_fused_patches_of_all_tokens():
+    """encode() leaves the wrist's class and register tokens out of the fusion (their fused values are
+    dropped): right only while every query token's fusion is independent of the other queries."""
+    torch.manual_seed(0)
+    fusion = WristQueryFusion(32, 4, 64, n_blocks=2, dropout=0.0).eval()
+    wrist, primary, prefix = torch.randn(3, 21, 32), torch.randn(3, 21, 32), 5
+    with torch.no_grad():
+        assert torch.allclose(fusion(wrist[:, prefix:], primary), fusion(wrist, primary)[:, prefix:], atol=1e-6)

@@ -1,0 +1,127 @@
+"""inference_backend='openvino': parity with eager torch on the same weights and noise."""
+
+import openvino as ov
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+
+from conftest import PRIMARY, tiny_batch, tiny_config
+from lerobot_ctvam.flow import uniform_noise
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.openvino_backend import OpenVINOCTVAM
+
+H, D = 8, 4  # the tiny config's chunk and action dims
+HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+def observation(config, batch_size: int = 1) -> dict[str, torch.Tensor]:
+    batch = tiny_batch(config, batch_size=batch_size, seed=3)
+    return {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+
+
+def pair(**overrides) -> tuple[CTVAMPolicy, CTVAMPolicy]:
+    """An eager policy and an OpenVINO one with the same weights."""
+    torch.manual_seed(0)
+    eager = CTVAMPolicy(tiny_config(**overrides))
+    fast = CTVAMPolicy(tiny_config(inference_backend="openvino", **overrides))
+    fast.load_state_dict(eager.state_dict())
+    return eager, fast
+
+
+def chunk(policy, obs, noise, **kwargs):
+    policy.reset()
+    return policy.predict_action_chunk(obs, noise=noise.clone(), **kwargs)
+
+
+@pytest.fixture(scope="module")
+def policies():
+    return pair()
+
+
+def test_memory_and_velocity_match_eager(policies):
+    eager, _ = policies
+    model = eager.model.eval()
+    backend = OpenVINOCTVAM(model, "f32")
+    obs = eager._observation(eager._remember(observation(eager.config)))
+    with torch.no_grad():
+        memory, converted = model.encode(obs), backend.encode(obs)
+        for layer, layer_ov in zip(memory, converted, strict=True):
+            for stream in layer:
+                for t, t_ov in zip(layer[stream], layer_ov[stream], strict=True):
+                    assert (t - t_ov).abs().max() <= 1e-4, stream
+        actions = torch.rand(1, H, D) * 2 - 1
+        for tau in (0.0, 0.5, 0.875):
+            tau = torch.full((1,), tau)
+            gap = (model.velocity(actions, tau, memory) - backend.velocity(actions, tau, memory)).abs().max()
+            assert gap <= 1e-4
+    assert backend.startup_s > 0
+
+
+def test_the_chunk_matches_eager_and_the_fci_overlap_stays_exact(policies):
+    eager, fast = policies
+    obs, noise = observation(eager.config), uniform_noise((1, H, D))
+    assert (chunk(eager, obs, noise) - chunk(fast, obs, noise)).abs().max() <= 1e-3
+    leftover = torch.rand(5, D) * 2 - 1
+    for inpainting in ("fci", "hard"):
+        joined = chunk(fast, obs, noise, prev_chunk_left_over=leftover, inference_delay=3, inpainting=inpainting)
+        assert torch.equal(joined[0, :3], leftover[:3])
+        reference = chunk(eager, obs, noise, prev_chunk_left_over=leftover, inference_delay=3, inpainting=inpainting)
+        assert (joined - reference).abs().max() <= 1e-3
+
+
+def test_one_camera_and_a_batch_of_three():
+    eager, fast = pair(cameras=(PRIMARY,))
+    obs, noise = observation(eager.config, batch_size=3), uniform_noise((3, H, D))
+    assert (chunk(eager, obs, noise) - chunk(fast, obs, noise)).abs().max() <= 1e-3
+
+
+def test_training_drops_the_converted_graphs():
+    """The graphs hold the weights they were converted from: after training, the new weights must act."""
+    eager, fast = pair()
+    obs, noise = observation(eager.config), uniform_noise((1, H, D))
+    chunk(fast, obs, noise)  # converts
+    fast.train()
+    with torch.no_grad():
+        for p_fast, p_eager in zip(fast.parameters(), eager.parameters(), strict=True):
+            p_fast.add_(0.05)
+            p_eager.add_(0.05)
+    assert (chunk(eager, obs, noise) - chunk(fast, obs, noise)).abs().max() <= 1e-3
+
+
+def test_a_loaded_checkpoint_runs_its_own_weights(tmp_path):
+    eager, _ = pair()
+    eager.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.inference_backend = "openvino"  # as --policy.path=... --policy.inference_backend=openvino sets it
+    fast = CTVAMPolicy.from_pretrained(tmp_path, config=config)
+    obs, noise = observation(eager.config), uniform_noise((1, H, D))
+    assert (chunk(eager, obs, noise) - chunk(fast, obs, noise)).abs().max() <= 1e-3
+
+
+@pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bf16 units (OpenVINO reports no BF16 capability)")
+def test_bf16_chunk_is_within_bounds():
+    eager, _ = pair()
+    fast = CTVAMPolicy(tiny_config(inference_backend="openvino_bf16"))
+    fast.load_state_dict(eager.state_dict())
+    obs, noise = observation(eager.config), uniform_noise((1, H, D))
+    assert (chunk(eager, obs, noise) - chunk(fast, obs, noise)).abs().max() <= 5e-2
+
+
+@pytest.mark.skipif(HAS_BF16, reason="this CPU has bf16 units")
+def test_bf16_without_bf16_units_is_refused_by_name():
+    eager, _ = pair()
+    fast = CTVAMPolicy(tiny_config(inference_backend="openvino_bf16"))
+    with pytest.raises(RuntimeError, match="no bf16 instructions.*inference_backend='openvino'"):
+        chunk(fast, observation(eager.config), uniform_noise((1, H, D)))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (dict(inference_backend="onnx"), "inference_backend must be"),
+        (dict(inference_backend="openvino", inference_autocast_bf16=True), "openvino_bf16"),
+    ],
+)
+def test_bad_backend_settings_are_refused(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_config(**overrides)
