@@ -12,6 +12,7 @@ import warnings
 
 import torch
 from torch import Tensor, nn
+from transformers.utils import logging as hf_logging
 
 from lerobot_ctvam.model import CTVAM, Observation
 from lerobot_ctvam.tars import KV, MEMORY_STREAMS
@@ -89,9 +90,14 @@ class OpenVINOCTVAM:
         if key not in self._compiled:
             ov = _openvino()
             start = time.perf_counter()
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # the tracer's notes on shape checks and deprecated calls
-                graph = ov.convert_model(module, example_input=inputs)
+            verbosity = hf_logging.get_verbosity()
+            hf_logging.set_verbosity_error()  # tracing touches DINOv3's loss_type, which transformers notes
+            try:
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the tracer's notes on shape checks and deprecated calls
+                    graph = ov.convert_model(module, example_input=inputs)
+            finally:
+                hf_logging.set_verbosity(verbosity)
             self._compiled[key] = ov.compile_model(graph, "CPU", self.properties)
             self.startup_s += time.perf_counter() - start
             logger.info("CT-VAM: %s converted to OpenVINO in %.1f s", key[0], time.perf_counter() - start)
