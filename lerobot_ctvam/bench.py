@@ -189,7 +189,9 @@ def latency_row(name: str, image: int, repeats: int) -> dict:
         fn = predict_fn(name, policy, batch)
         try:
             fn()  # the first chunk converts and compiles where the backend does
-        except RuntimeError as error:  # e.g. openvino_bf16 on a CPU without bf16 units
+        except RuntimeError as error:  # a backend this CPU cannot run (openvino_bf16 without bf16 units)
+            if backend_of(name) == "torch":
+                raise
             return {"name": name, "image": image, "error": str(error).split(";")[0]}
         startup = time.perf_counter() - start
         times = timed(fn, repeats)

@@ -7,7 +7,7 @@ small preset but overrides its width.
 
 import logging
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
@@ -25,6 +25,9 @@ LIBERO_PRIMARY_KEY = "observation.images.image"
 LIBERO_WRIST_KEY = "observation.images.image2"
 # Last components of camera keys that name a wrist (hand-eye) camera, for auto-detection.
 WRIST_KEY_HINTS = ("wrist", "gripper", "hand", "image2", "eye_in_hand")
+
+InferenceBackend = Literal["torch", "openvino", "openvino_bf16"]
+INFERENCE_BACKENDS = get_args(InferenceBackend)
 
 PRESETS: dict[str, dict] = {
     # DINOv3 ViT-S+/16 (4 registers, SwiGLU FFN, 28.7M) + a 6-layer TARS decoder at d=512: 68M in total.
@@ -126,7 +129,7 @@ class CTVAMConfig(PreTrainedConfig):
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
         inference_backend: what runs sampling at inference: "torch" (this module), "openvino" (OpenVINO's CPU
-            plugin, fp32; converted from the loaded weights on the first chunk, once per input shape) or
+            plugin, fp32; converted from the weights when the checkpoint loads, and for any new input shape) or
             "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as AMX); measured in
             docs/benchmarks.md. Training always runs in torch.
         inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
@@ -196,7 +199,7 @@ class CTVAMConfig(PreTrainedConfig):
     num_inference_steps: int = 8
     do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
-    inference_backend: Literal["torch", "openvino", "openvino_bf16"] = "torch"
+    inference_backend: InferenceBackend = "torch"
     inpainting: Inpainting = "fci"
     rtc_config: RTCConfig | None = None  # set by lerobot-rollout --inference.type=rtc (--inference.rtc.*)
 
@@ -251,9 +254,9 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(f"Need 0 <= tau_min < tau_max <= 1, got {self.tau_min}, {self.tau_max}.")
         if self.inpainting not in INPAINTING_MODES:
             raise ValueError(f"inpainting must be one of {list(INPAINTING_MODES)}, got {self.inpainting!r}.")
-        if self.inference_backend not in ("torch", "openvino", "openvino_bf16"):
+        if self.inference_backend not in INFERENCE_BACKENDS:
             raise ValueError(
-                f"inference_backend must be 'torch', 'openvino' or 'openvino_bf16', got {self.inference_backend!r}."
+                f"inference_backend must be one of {list(INFERENCE_BACKENDS)}, got {self.inference_backend!r}."
             )
         if self.inference_backend != "torch" and (self.device or "cpu") != "cpu":
             raise ValueError(

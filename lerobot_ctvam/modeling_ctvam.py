@@ -59,7 +59,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         digest = torch.tensor(list(digest_of(self.fingerprint)), dtype=torch.uint8)
         self.register_buffer("fingerprint_digest", digest)
         self.init_rtc_processor()
-        self._openvino: OpenVINOCTVAM | None = None  # inference_backend="openvino*": built on the first chunk
+        self._openvino: OpenVINOCTVAM | None = None  # inference_backend="openvino*": built at load or first chunk
         self.reset()
 
     @classmethod

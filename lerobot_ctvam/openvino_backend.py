@@ -9,6 +9,7 @@ The graphs are converted from the torch model's current weights on first use, on
 import logging
 import time
 import warnings
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -73,12 +74,11 @@ class OpenVINOCTVAM:
     """`encode` and `velocity` of a CTVAM, run by OpenVINO's CPU plugin at the given precision."""
 
     def __init__(self, model: CTVAM, precision: str):
-        ov = _openvino()
-        if precision == "bf16" and "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        capabilities = _openvino().Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        if precision == "bf16" and "BF16" not in capabilities:
             raise RuntimeError(
                 "inference_backend='openvino_bf16': this CPU has no bf16 instructions (OpenVINO's "
-                f"OPTIMIZATION_CAPABILITIES: {ov.Core().get_property('CPU', 'OPTIMIZATION_CAPABILITIES')}); "
-                "use inference_backend='openvino' (fp32)."
+                f"OPTIMIZATION_CAPABILITIES: {capabilities}); use inference_backend='openvino' (fp32)."
             )
         self.model = model.eval()
         # One OpenVINO thread per torch intra-op thread, so OMP_NUM_THREADS=1 deployments stay on one core.
@@ -86,8 +86,10 @@ class OpenVINOCTVAM:
         self._compiled: dict[tuple, object] = {}
         self.startup_s = 0.0  # conversion and compilation time so far
 
-    def _compile(self, key: tuple, module: nn.Module, inputs: tuple):
+    def _compile(self, key: tuple, make_module: Callable[[], nn.Module], inputs: tuple):
+        """The compiled graph for `key`; the wrapper module is only built when it must be converted."""
         if key not in self._compiled:
+            module = make_module()
             ov = _openvino()
             start = time.perf_counter()
             verbosity = hf_logging.get_verbosity()
@@ -112,10 +114,10 @@ class OpenVINOCTVAM:
         two_views = obs.wrist is not None
         inputs = (obs.primary, *([obs.wrist] if two_views else []), obs.state, obs.task_id)  # no None inputs
         key = ("encoder", *(tuple(t.shape) for t in inputs))
-        compiled = self._compile(key, _Encoder(self.model, two_views), inputs)
+        compiled = self._compile(key, lambda: _Encoder(self.model, two_views), inputs)
         return unflatten_memory(tuple(self._run(compiled, inputs)))
 
     def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
         inputs = (noised_actions, tau, *flatten_memory(memory))
         key = ("velocity step", *(tuple(t.shape) for t in inputs))
-        return self._run(self._compile(key, _Velocity(self.model), inputs), inputs)[0]
+        return self._run(self._compile(key, lambda: _Velocity(self.model), inputs), inputs)[0]
