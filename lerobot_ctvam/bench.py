@@ -257,25 +257,36 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
     return "\n".join(lines)
 
 
-THROUGHPUT_ROWS = [("ctvam paper", 224), ("ctvam small", 96), ("diffusion", 224), ("act", 224), ("multi_task_dit", 224)]
+THROUGHPUT_ROWS = [
+    ("ctvam paper", 224),
+    ("ctvam paper bf16 autocast", 224),
+    ("ctvam small", 96),
+    ("ctvam small bf16 autocast", 96),
+    ("diffusion", 224),
+    ("act", 224),
+    ("multi_task_dit", 224),
+]
 
 
 def bench_train_throughput(batch_size: int, repeats: int) -> str:
     lines = [
-        f"Batch size {batch_size}; forward + backward + AdamW step, fp32.",
+        f"Batch size {batch_size}; forward + backward + AdamW step, fp32 weights. bf16 autocast: the forward",
+        "under torch's CPU autocast, as `lerobot-train --policy.use_amp=true` trains (through accelerate).",
         "",
         "| policy | images | trainable params | s/step (median) | samples/s |",
         "|---|---|---|---|---|",
     ]
     with tempfile.TemporaryDirectory() as tmp:
         for name, image in tqdm(THROUGHPUT_ROWS, desc="train throughput"):
-            policy = make_policy(name, image, Path(tmp)).train()
+            policy = make_policy(name.removesuffix(" bf16 autocast"), image, Path(tmp)).train()
             params = [p for p in policy.parameters() if p.requires_grad]
             optim = torch.optim.AdamW(params, lr=1e-4)
             batch = make_batch(policy, image, batch_size, train=True)
+            autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=name.endswith("bf16 autocast"))
 
             def step():
-                loss, _ = policy.forward(dict(batch))
+                with autocast:
+                    loss, _ = policy.forward(dict(batch))
                 optim.zero_grad()
                 loss.backward()
                 optim.step()

@@ -33,6 +33,12 @@ from lerobot_ctvam.envs.fetch_spec import (  # noqa: F401  (re-exported for the 
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
+# gymnasium_robotics prints, at import, a notice about its Adroit hands' rewards (not used here) to every
+# process's stderr; its notice table lives in farama_notifications, so it is taken out of there first.
+from farama_notifications import notifications  # noqa: E402
+
+notifications.pop("gymnasium_robotics", None)
+
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
