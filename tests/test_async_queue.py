@@ -153,13 +153,16 @@ def test_stall_accounting_with_a_known_delay(observation):
         assert len(queue.chunks) == steps // H
         assert len(queue.chunks) * delay <= queue.stall_s <= len(queue.chunks) * (delay + 0.25)
 
-    # FCI, L = D + small < K dt: only the cold start is exposed.
+    # FCI, L = D + small < K dt: only the cold start is exposed. On a loaded CPU a call can still outlast
+    # the window, and then only its excess over K dt may show (a queue that waited for every call, as
+    # sync does, would expose whole latencies: K dt = 200 ms more per chunk).
     delay = 0.08
     with AsyncChunkQueue(make_policy(delay), mode="fci", overlap=k, control_period_s=dt, seed=0) as queue:
         run(queue, observation, steps, ControlClock(dt))
         cold = queue.executed[0].wait_s
         assert cold >= delay
-        assert queue.stall_s - cold <= 0.1
+        excess = sum(max(0.0, c.latency_s - k * dt) for c in queue.chunks[1:])
+        assert queue.stall_s - cold <= excess + 0.1
 
     # FCI, L = D + small > K dt: each later chunk exposes about D - K dt, as eq. app_stall_async says.
     delay = 0.45
