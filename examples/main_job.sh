@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-6000}"          # about 17 minutes on two CPU cores
+STEPS="${CTVAM_STEPS:-6000}"          # about 20 minutes on two fast CPU cores (docs/main_job.md)
 EPISODES="${CTVAM_EPISODES:-200}"     # expert demonstrations per task (reach: 4x, its episodes are short)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
 
