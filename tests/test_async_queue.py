@@ -141,6 +141,12 @@ def test_postprocessor_applies_on_the_way_out(observation):
 
 
 @pytest.mark.timeout(120)
+def latency_beyond_window(queue: AsyncChunkQueue, window_s: float) -> float:
+    """What eq. app_stall_async says async FCI exposes after the cold start: each later call's measured
+    latency beyond the K dt window that the executing chunk's overlap covers."""
+    return sum(max(0.0, c.latency_s - window_s) for c in queue.chunks[1:])
+
+
 def test_stall_accounting_with_a_known_delay(observation):
     """A policy slowed by D per chunk, dt = 50 ms, K = 4 (window 200 ms). Generous margins: shared CPUs."""
     dt, k, steps = 0.05, 4, 24
@@ -161,8 +167,7 @@ def test_stall_accounting_with_a_known_delay(observation):
         run(queue, observation, steps, ControlClock(dt))
         cold = queue.executed[0].wait_s
         assert cold >= delay
-        excess = sum(max(0.0, c.latency_s - k * dt) for c in queue.chunks[1:])
-        assert queue.stall_s - cold <= excess + 0.1
+        assert queue.stall_s - cold <= latency_beyond_window(queue, k * dt) + 0.1
 
     # FCI, L = D + small > K dt: each later chunk exposes about D - K dt, as eq. app_stall_async says.
     delay = 0.45
@@ -172,8 +177,7 @@ def test_stall_accounting_with_a_known_delay(observation):
         assert len(queue.inference_starts) == n_chunks
         exposed = queue.stall_s - queue.executed[0].wait_s
         assert later * (delay - k * dt) <= exposed <= later * (delay - k * dt + 0.2)
-        predicted = sum(max(0.0, c.latency_s - k * dt) for c in queue.chunks[1:])
-        assert exposed == pytest.approx(predicted, abs=0.1 * later)
+        assert exposed == pytest.approx(latency_beyond_window(queue, k * dt), abs=0.1 * later)
 
 
 @pytest.mark.timeout(60)
