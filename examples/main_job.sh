@@ -19,9 +19,10 @@ start=$SECONDS
 
 echo "== [1/3] recording expert episodes (reach $((4 * EPISODES)), push $((3 * EPISODES)), pick_and_place $((2 * EPISODES))) -> $OUT/data"
 # PNG frames (no codec blur on the block's edges) and the block and goal positions as a training-only target.
+# Two recording processes (tasks side by side, one core each), merged into the same dataset as one would write.
 "$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" \
     --episodes="{reach: $((4 * EPISODES)), push: $((3 * EPISODES)), pick_and_place: $((2 * EPISODES))}" \
-    --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true
+    --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=2
 
 echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
 # One torch thread: the data-loader worker decodes the frames on the other core.

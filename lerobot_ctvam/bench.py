@@ -334,13 +334,15 @@ def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str,
     budget = bench_budget.Budget(
         dataset_repo_id=args.dataset_repo_id, dataset_root=Path(args.dataset_root).resolve(), steps=args.steps,
         batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seed=args.seed,
-        eval_seed=args.eval_seed,
+        eval_seed=args.eval_seed, minutes=args.minutes,
     )
     chosen = {name: entries[name] for name in args.only} if args.only else entries
     bin_dir = Path(sys.executable).parent  # lerobot-train and lerobot-eval of this environment
     out = Path(args.output_dir) / args.bench
+    probes = tqdm(chosen.items(), desc=f"{args.bench}: timing probes", unit="run", disable=args.minutes is None)
+    steps = {name: bench_budget.plan_steps(name, entry, budget, out, bin_dir) for name, entry in probes}
     rows = [
-        bench_budget.train_and_eval(name, entry, budget, out, bin_dir)
+        bench_budget.train_and_eval(name, entry, budget, steps[name], out, bin_dir)
         for name, entry in tqdm(chosen.items(), desc=args.bench, unit="run")
     ]
     plot = img_dir / f"{args.bench}.png"
@@ -353,7 +355,9 @@ def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
     p.add_argument("--dataset.repo_id", dest="dataset_repo_id", default="local/fetch_mt")
     p.add_argument("--dataset.root", dest="dataset_root", required=True, help="a dataset written by ctvam-record")
     p.add_argument("--tasks", default="reach,push,pick_and_place", help="Fetch tasks to evaluate")
-    p.add_argument("--steps", type=int, default=1000)
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int, default=1000, help="the same training steps for every entry")
+    length.add_argument("--minutes", type=float, help="the same wall-clock training minutes for every entry instead")
     p.add_argument("--batch_size", type=int, default=16)
     p.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
     p.add_argument("--seed", type=int, default=1000, help="training seed")

@@ -1,15 +1,21 @@
 """``ctvam-record``: scripted-expert demonstrations in the Fetch suite, written as a LeRobotDataset (v3).
 
     ctvam-record --env.type=fetch --tasks=reach,push,pick_and_place --episodes_per_task=50 \\
-        --repo_id=local/fetch_mt --root=DIR --seed=0 [--env.observation_height=64 --env.observation_width=64]
+        --repo_id=local/fetch_mt --root=DIR --seed=0 [--env.observation_height=64 --env.observation_width=64] \\
+        [--num_workers=2]
 
 Only successful expert episodes are kept (failed ones are dropped and counted); episode seeds run
 ``seed, seed+1, ...`` per task until enough succeed, so the same seed gives the same dataset. Frames
 use the keys, dtypes, image size and fps that ``--env.type=fetch`` gives lerobot-eval.
 """
 
+import multiprocessing
+import queue
 import shutil
 import sys
+import tempfile
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +24,8 @@ import datasets
 import draccus
 import numpy as np
 from lerobot.configs import parser
-from lerobot.datasets import LeRobotDataset
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.datasets.aggregate import aggregate_datasets
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_ENV_STATE
 from tqdm import tqdm
@@ -54,6 +61,9 @@ class RecordConfig:
     action_noise: float = 0.0
     # Give up on a task after this many episode attempts per kept episode.
     max_attempts_per_episode: int = 3
+    # Processes recording tasks side by side (one task each; rendering is single-threaded), merged in
+    # task order: the dataset is the same as with one.
+    num_workers: int = 1
 
     def __post_init__(self):
         if not isinstance(self.env, FetchEnvConfig):
@@ -67,6 +77,8 @@ class RecordConfig:
             raise ValueError(f"--episodes names {unknown}, which are not among the recorded tasks {self.tasks}.")
         if self.action_noise < 0:
             raise ValueError(f"action_noise is a standard deviation and cannot be negative, got {self.action_noise}.")
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be at least 1, got {self.num_workers}.")
         if any(n < 1 for n in self.episodes.values()):
             raise ValueError(f"Every per-task episode count must be at least 1, got {self.episodes}.")
         for task in parse_tasks(self.tasks):
@@ -104,12 +116,11 @@ def _prepare_root(root: Path, overwrite: bool) -> None:
         root.rmdir()  # LeRobotDataset.create wants to make the directory itself
 
 
-def record(cfg: RecordConfig) -> LeRobotDataset:
+def record_tasks(cfg: RecordConfig, tasks: list[str], root: Path, report: Callable[[str | None], None]) -> None:
+    """Record ``tasks`` in order into a new dataset at ``root``; ``report(None)`` after each kept
+    episode and ``report(line)`` for each task's summary."""
     env_cfg: FetchEnvConfig = cfg.env
     datasets.disable_progress_bars()  # LeRobot writes each PNG episode through datasets.map: one bar per episode
-    tasks = parse_tasks(cfg.tasks)
-    root = cfg.dataset_root
-    _prepare_root(root, cfg.overwrite)
     dataset = LeRobotDataset.create(
         repo_id=cfg.repo_id,
         fps=env_cfg.fps,
@@ -121,7 +132,6 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
         # warnings on machines where torchcodec's FFmpeg libraries are missing.
         video_backend="pyav",
     )
-    progress = tqdm(total=sum(cfg.episodes_for(t) for t in tasks), desc="recording episodes", unit="ep")
     try:
         for task in tasks:
             env = FetchEnv(task, **env_cfg.gym_kwargs)
@@ -146,20 +156,73 @@ def record(cfg: RecordConfig) -> LeRobotDataset:
                     # pool costs more than the encoding itself (100 reach episodes: 22 s instead of 32 s).
                     dataset.save_episode(parallel_encoding=False)
                     kept += 1
-                    progress.update()
+                    report(None)
             finally:
                 env.close()
-            tqdm.write(f"{task}: kept {kept} episodes, dropped {dropped} failed expert episodes")
+            report(f"{task}: kept {kept} episodes, dropped {dropped} failed expert episodes")
+    finally:
+        dataset.finalize()
+
+
+def _record_shard(cfg: RecordConfig, task: str, root: Path, reports: queue.Queue) -> None:
+    quiet_video_encoders()  # a spawned worker starts without the parent's settings
+    record_tasks(cfg, [task], root, reports.put)
+
+
+def _record_in_parallel(cfg: RecordConfig, tasks: list[str], root: Path, workers: int, report: Callable) -> None:
+    """One worker process per task (each renders on its own core), each into its own dataset, then
+    LeRobot's aggregation merges them in task order: the same episodes, in the same order, as one process."""
+    shards = Path(tempfile.mkdtemp(prefix=f".{root.name}-shards-", dir=root.parent))
+    try:
+        # spawn: MuJoCo's rendering contexts and torch's threads do not survive a fork.
+        context = multiprocessing.get_context("spawn")
+        with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
+            reports = manager.Queue()
+            jobs = [pool.submit(_record_shard, cfg, task, shards / task, reports) for task in tasks]
+            while not all(job.done() for job in jobs):
+                try:
+                    report(reports.get(timeout=0.2))
+                except queue.Empty:
+                    pass
+            while not reports.empty():
+                report(reports.get())
+            for job in jobs:
+                job.result()  # a worker's error, raised here
+        aggregate_datasets(
+            repo_ids=[cfg.repo_id] * len(tasks), aggr_repo_id=cfg.repo_id, roots=[shards / t for t in tasks], aggr_root=root
+        )
+    finally:
+        shutil.rmtree(shards, ignore_errors=True)
+
+
+def record(cfg: RecordConfig) -> LeRobotDatasetMetadata:
+    tasks = parse_tasks(cfg.tasks)
+    root = cfg.dataset_root
+    _prepare_root(root, cfg.overwrite)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    progress = tqdm(total=sum(cfg.episodes_for(t) for t in tasks), desc="recording episodes", unit="ep")
+
+    def report(line: str | None) -> None:
+        if line is None:
+            progress.update()
+        else:
+            tqdm.write(line)
+
+    try:
+        workers = min(cfg.num_workers, len(tasks))
+        if workers == 1:
+            record_tasks(cfg, tasks, root, report)
+        else:
+            _record_in_parallel(cfg, tasks, root, workers, report)
     finally:
         progress.close()
-        dataset.finalize()
-    return dataset
+    return LeRobotDatasetMetadata(cfg.repo_id, root=root)
 
 
 @parser.wrap()
 def record_main(cfg: RecordConfig) -> None:
-    dataset = record(cfg)
-    print(f"Wrote {dataset.meta.total_episodes} episodes ({dataset.meta.total_frames} frames) to {dataset.root}")
+    meta = record(cfg)
+    print(f"Wrote {meta.total_episodes} episodes ({meta.total_frames} frames) to {meta.root}")
 
 
 def main() -> None:

@@ -3,14 +3,20 @@
 import argparse
 import json
 import os
+import sys
 from datetime import datetime
+from pathlib import Path
 
 import draccus
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_ctvam import bench, learning_curve
-from lerobot_ctvam.bench_budget import ABLATIONS, POLICIES, Budget, table
+from lerobot.datasets import LeRobotDatasetMetadata
+from lerobot.utils.constants import OBS_ENV_STATE
+
+from lerobot_ctvam.bench_budget import ABLATIONS, POLICIES, Budget, step_seconds, table, training_dataset
+from lerobot_ctvam.record import RecordConfig, record
 from lerobot_ctvam.bench_plots import plot_latency, plot_success
 
 
@@ -19,9 +25,11 @@ def test_every_entry_is_a_valid_lerobot_train_policy_flag_set(entry):
     flags = dict(arg.removeprefix("--policy.").split("=", 1) for arg in entry.policy_args)
     config_class = PreTrainedConfig.get_choice_class(flags.pop("type"))
     parsed = draccus.parse(config_class, args=[f"--{k}={v}" for k, v in flags.items()])
-    default = config_class()
+    # Against the entry's preset (CT-VAM's small one), every other flag names a real field and changes it.
+    preset = {"preset": flags.pop("preset")} if "preset" in flags else {}
+    default = draccus.parse(config_class, args=[f"--{k}={v}" for k, v in preset.items()])
     changed = [k for k in flags if getattr(parsed, k) != getattr(default, k)]
-    assert sorted(changed) == sorted(flags)  # every flag names a real field and changes it
+    assert sorted(changed) == sorted(flags)
 
 
 def test_ablations_differ_from_the_default_by_one_switch():
@@ -33,13 +41,41 @@ def test_ablations_differ_from_the_default_by_one_switch():
 
 def test_table_reports_per_task_and_mean_success(tmp_path):
     budget = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach,push", n_episodes=4, seed=0, eval_seed=9)
-    rows = [{"label": "A", "success": {"reach": 50.0, "push": 25.0}, "train_min": 1.5}]
+    rows = [{"label": "A", "success": {"reach": 50.0, "push": 25.0}, "steps": 10, "train_min": 1.5}]
     text = table(rows, budget)
-    assert "| A | 50 | 25 | 37.5 | 1.5 |" in text
+    assert "| A | 50 [15, 85] | 25 [5, 70] | 37.5 | 10 | 1.5 |" in text  # Wilson intervals of 2/4 and 1/4
     assert "10 steps at batch 2" in text and "4 episodes per task" in text
+    timed = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, seed=0, eval_seed=9, minutes=25)
+    assert "25 training minutes at batch 2" in table([{**rows[0], "success": {"reach": 0.0}}], timed)
+    with pytest.raises(ValueError, match="minutes must be positive"):
+        Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, seed=0, eval_seed=9, minutes=0)
     plot_success(rows, ["reach", "push"], 4, tmp_path / "s.png", "t")
     plot_latency([("a", 10.0, 12.0), ("b", 100.0, 150.0)], tmp_path / "l.png", "t")
     assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
+
+
+def test_step_seconds_reads_the_last_logged_interval():
+    log = (
+        "INFO step:20 smpl:320 loss:1.6 updt_s:0.766 data_s:5.913 smp/s:2\r"
+        "Training: 50%|#### | 30/60\rINFO step:40 smpl:640 loss:0.9 updt_s:0.364 data_s:0.031 smp/s:40\n"
+    )
+    assert step_seconds(log) == pytest.approx(0.395)
+    with pytest.raises(RuntimeError, match="no step times"):
+        step_seconds("Training: 0%| 0/60")
+
+
+def test_policies_without_the_position_target_train_on_a_copy_without_positions(tmp_path):
+    """ACT and diffusion would take the sim-only positions as an input the env never gives; CT-VAM learns them."""
+    root = tmp_path / "data"
+    record(draccus.parse(RecordConfig, args=["--env.type=fetch", "--env.observation_height=32", "--env.observation_width=32",
+                                             f"--root={root}", "--tasks=reach", "--episodes_per_task=2", "--positions=true"]))
+    budget = Budget("local/fetch_mt", root, steps=10, batch_size=2, tasks="reach", n_episodes=4, seed=0, eval_seed=9)
+    bin_dir = Path(sys.executable).parent
+    assert training_dataset(POLICIES["ctvam"], budget, tmp_path / "out", bin_dir) == root
+    copy = training_dataset(POLICIES["act"], budget, tmp_path / "out", bin_dir)
+    meta = LeRobotDatasetMetadata("local/fetch_mt", root=copy)
+    assert OBS_ENV_STATE not in meta.features and meta.total_frames == LeRobotDatasetMetadata("local/fetch_mt", root=root).total_frames
+    assert set(meta.camera_keys) == {"observation.images.external", "observation.images.gripper"}
 
 
 def test_write_section_replaces_only_its_own_markers(tmp_path):

@@ -122,6 +122,7 @@ def test_refuses_non_empty_directory_unless_overwrite(tmp_path):
         (["--tasks=reach", "--episodes={push: 3}"], "not among the recorded tasks"),
         (["--tasks=reach", "--episodes={reach: 0}"], "at least 1"),
         (["--action_noise=-0.1"], "cannot be negative"),
+        (["--num_workers=0"], "num_workers"),
     ],
 )
 def test_bad_arguments_raise_value_error(tmp_path, args, message):
@@ -148,3 +149,22 @@ def test_cli_prints_a_clear_error(tmp_path):
     )
     assert result.returncode != 0
     assert "not empty; pass --overwrite=true" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_parallel_recording_writes_the_same_dataset(recorded, tmp_path):
+    """Two worker processes (tasks side by side), merged: the one-process dataset, frame for frame and in order."""
+    cfg, root = recorded
+    parallel = tmp_path / "parallel"
+    record(make_config(parallel, "--tasks=reach,push,pick_and_place", "--episodes_per_task=2", "--seed=7",
+                       "--positions=true", "--num_workers=2"))
+    first, second = LeRobotDataset(cfg.repo_id, root=root), LeRobotDataset(cfg.repo_id, root=parallel)
+    assert second.meta.total_episodes == 6 and second.meta.total_frames == first.meta.total_frames
+    for key in (OBS_STATE, OBS_ENV_STATE, ACTION, "episode_index", "task_index", "index", "frame_index"):
+        np.testing.assert_array_equal(episode_arrays(first, key), episode_arrays(second, key), err_msg=key)
+    assert first.meta.tasks.equals(second.meta.tasks)
+    for i in (0, len(first) // 2, len(first) - 1):
+        for key in (EXTERNAL, GRIPPER):
+            torch.testing.assert_close(first[i][key], second[i][key], atol=0, rtol=0)
+    for key in (OBS_STATE, ACTION, EXTERNAL):
+        for stat in ("mean", "std", "min", "max"):
+            np.testing.assert_allclose(first.meta.stats[key][stat], second.meta.stats[key][stat], rtol=1e-5, atol=1e-6)
