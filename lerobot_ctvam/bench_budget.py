@@ -133,7 +133,7 @@ def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path
         probe = run_dir / "probe"
         dataset_root = training_dataset(entry, budget, out, bin_dir)
         _run(_train_cmd(entry, budget, dataset_root, PROBE_STEPS, probe, bin_dir, PROBE_LOG_FREQ, save=False), run_dir / "probe.log")
-        shutil.rmtree(probe)
+        shutil.rmtree(probe, ignore_errors=True)  # lerobot-train writes nothing there without checkpoints
         steps_file.write_text(f"{max(1, int(budget.minutes * 60 / step_seconds((run_dir / 'probe.log').read_text())))}\n")
     return int(steps_file.read_text())
 
