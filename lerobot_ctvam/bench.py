@@ -330,7 +330,8 @@ def publish(bench: str, command: str, table: str, out: Path, docs: Path | None) 
     return written
 
 
-def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str, img_dir: Path) -> str:
+def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str, name: str, out: Path) -> str:
+    """Train and evaluate every entry (runs under ``out``); the table, with the plot ``out/img/<name>.png``."""
     budget = bench_budget.Budget(
         dataset_repo_id=args.dataset_repo_id, dataset_root=Path(args.dataset_root).resolve(), steps=args.steps,
         batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seed=args.seed,
@@ -338,14 +339,13 @@ def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str,
     )
     chosen = {name: entries[name] for name in args.only} if args.only else entries
     bin_dir = Path(sys.executable).parent  # lerobot-train and lerobot-eval of this environment
-    out = Path(args.output_dir) / args.bench
     probes = tqdm(chosen.items(), desc=f"{args.bench}: timing probes", unit="run", disable=args.minutes is None)
     steps = {name: bench_budget.plan_steps(name, entry, budget, out, bin_dir) for name, entry in probes}
     rows = [
         bench_budget.train_and_eval(name, entry, budget, steps[name], out, bin_dir)
         for name, entry in tqdm(chosen.items(), desc=args.bench, unit="run")
     ]
-    plot = img_dir / f"{args.bench}.png"
+    plot = out / "img" / f"{name}.png"
     plot_success(rows, args.tasks.split(","), args.n_episodes, plot, title)
     return bench_budget.table(rows, budget) + f"\n\n![{title}](img/{plot.name})"
 
@@ -404,7 +404,9 @@ def main() -> None:
         print(learning_curve.evaluate_curve(args))
         print(f"\nplot: {Path(args.output_dir) / 'learning_curve.png'}")
         return
-    out = Path(args.output_dir) / args.bench
+    # An equal-minutes run is its own benchmark beside the equal-steps one: its own runs, docs section and plot.
+    name = args.bench + ("_minutes" if getattr(args, "minutes", None) is not None else "")
+    out = Path(args.output_dir) / name
     if args.bench == "latency":
         table = bench_latency(args.repeats, out / "img")
     elif args.bench == "train-throughput":
@@ -412,11 +414,11 @@ def main() -> None:
     elif args.bench == "rollout":
         table = bench_rollout.bench_rollout(args)
     elif args.bench == "success":
-        table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget", out / "img")
+        table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget", name, out)
     else:
-        table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", out / "img")
+        table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", name, out)
     print(table)
-    written = publish(args.bench, "ctvam-bench " + shlex.join(sys.argv[1:]), table, out, args.docs)
+    written = publish(name, "ctvam-bench " + shlex.join(sys.argv[1:]), table, out, args.docs)
     print("\nwritten: " + ", ".join(map(str, written)))
 
 

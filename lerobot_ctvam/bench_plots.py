@@ -10,12 +10,15 @@ import matplotlib.pyplot as plt
 from lerobot_ctvam.stats import wilson_interval
 
 def plot_success(rows: list[dict], tasks: list[str], n_episodes: int, path: Path, title: str) -> None:
-    """Grouped bars: success % per task, one colour per row (``{"label", "success": {task: %}}``)."""
+    """Grouped bars: success % per task with Wilson 95% bars, one colour per row (``{"label", "success": {task: %}}``)."""
     width = 0.8 / len(rows)
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) + 0.3 * len(rows), 3.4))
     for i, row in enumerate(rows):
         xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
-        ax.bar(xs, [row["success"][task] for task in tasks], width, label=row["label"])
+        rates = [row["success"][task] for task in tasks]
+        bounds = [wilson_interval(round(r * n_episodes / 100), n_episodes) for r in rates]
+        yerr = [[r - 100 * low for r, (low, _) in zip(rates, bounds, strict=True)], [100 * high - r for r, (_, high) in zip(rates, bounds, strict=True)]]
+        ax.bar(xs, rates, width, yerr=yerr, capsize=2, error_kw={"linewidth": 0.8}, label=row["label"])
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel(f"success % ({n_episodes} episodes)")
     ax.set_ylim(0, 100)
@@ -56,7 +59,7 @@ def plot_curve(points: list[dict], tasks: list[str], path: Path, title: str) -> 
     for task in tasks:
         rates = [100 * p["wins"][task] / p["n"] for p in points]
         bounds = [wilson_interval(p["wins"][task], p["n"]) for p in points]
-        errors = [[r - 100 * lo for r, (lo, _) in zip(rates, bounds)], [100 * hi - r for r, (_, hi) in zip(rates, bounds)]]
+        errors = [[r - 100 * lo for r, (lo, _) in zip(rates, bounds, strict=True)], [100 * hi - r for r, (_, hi) in zip(rates, bounds, strict=True)]]
         ax.errorbar(minutes, rates, yerr=errors, marker="o", capsize=3, label=task)
     ax.set_xlabel("training minutes (2 CPU cores)")
     ax.set_ylabel(f"success % ({points[0]['n']} episodes, 95% CI)")
