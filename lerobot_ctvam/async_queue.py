@@ -160,10 +160,12 @@ class AsyncChunkQueue:
     def close(self, timeout: float | None = None) -> None:
         """Stop the worker, waiting at most ``timeout`` seconds (None: no limit) for an inference in
         flight. Idempotent, and safe from a signal handler that interrupted select_action."""
+        if self._closed:
+            return
+        # The flag before the lock: a control loop in another thread that takes the lock step after step
+        # (Python's locks are not fair) raises at its next step instead of holding this call off.
+        self._closed = True
         with self._lock:
-            if self._closed:
-                return
-            self._closed = True
             self._drop_pending(timeout)
             self._worker.shutdown(wait=timeout is None, cancel_futures=True)
 
