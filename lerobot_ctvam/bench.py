@@ -414,7 +414,8 @@ def main() -> None:
     elif args.bench == "rollout":
         table = bench_rollout.bench_rollout(args)
     elif args.bench == "success":
-        table = bench_equal_budget(args, bench_budget.POLICIES, "Fetch success at an equal training budget", name, out)
+        budget = "an equal wall-clock training budget" if name.endswith("_minutes") else "an equal training budget"
+        table = bench_equal_budget(args, bench_budget.POLICIES, f"Fetch success at {budget}", name, out)
     else:
         table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", name, out)
     print(table)

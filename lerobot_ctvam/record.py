@@ -196,6 +196,7 @@ def _record_in_parallel(cfg: RecordConfig, tasks: list[str], root: Path, workers
 
 
 def record(cfg: RecordConfig) -> LeRobotDatasetMetadata:
+    datasets.disable_progress_bars()  # also the merge's, which reads every shard through datasets
     tasks = parse_tasks(cfg.tasks)
     root = cfg.dataset_root
     _prepare_root(root, cfg.overwrite)
