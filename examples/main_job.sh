@@ -19,7 +19,7 @@ start=$SECONDS
 
 echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((4 * EPISODES))) -> $OUT/data"
 # PNG frames (no codec blur on the block's edges) and the block and goal positions as a training-only target.
-# Two recording processes (tasks side by side, one core each), merged into the same dataset as one would write.
+# Two recording processes (tasks side by side), merged into the same dataset as one would write.
 "$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((4 * EPISODES))}" \
     --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=2
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_ENV_STATE
 
-from lerobot_ctvam.stats import wilson_interval
+from lerobot_ctvam.stats import percent_interval
 
 # No pretrained weights can be downloaded here: every vision encoder starts from random weights.
 RANDOM_RESNET = ["--policy.pretrained_backbone_weights=null"]
@@ -124,11 +124,11 @@ def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path
     """The entry's training steps: the budget's, or as many as its probe says fit the budget's minutes.
     Kept in ``<run>/steps.txt``, so a rerun trains the same steps; the benchmark probes every entry before
     training any, so all probes see the same machine."""
-    steps_file = out / name / "steps.txt"
     if budget.minutes is None:
         return budget.steps
+    run_dir = out / name
+    steps_file = run_dir / "steps.txt"
     if not steps_file.exists():
-        run_dir = out / name
         run_dir.mkdir(parents=True, exist_ok=True)
         probe = run_dir / "probe"
         dataset_root = training_dataset(entry, budget, out, bin_dir)
@@ -191,8 +191,8 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Pat
 
 
 def _rate_with_interval(percent: float, n: int) -> str:
-    low, high = wilson_interval(round(percent * n / 100), n)
-    return f"{percent:.0f} [{100 * low:.0f}, {100 * high:.0f}]"
+    low, high = percent_interval(percent, n)
+    return f"{percent:.0f} [{low:.0f}, {high:.0f}]"
 
 
 def table(rows: list[dict], budget: Budget) -> str:

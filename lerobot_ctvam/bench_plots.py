@@ -7,7 +7,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from lerobot_ctvam.stats import wilson_interval
+from lerobot_ctvam.stats import percent_interval, wilson_interval
 
 def plot_success(rows: list[dict], tasks: list[str], n_episodes: int, path: Path, title: str) -> None:
     """Grouped bars: success % per task with Wilson 95% bars, one colour per row (``{"label", "success": {task: %}}``)."""
@@ -16,9 +16,8 @@ def plot_success(rows: list[dict], tasks: list[str], n_episodes: int, path: Path
     for i, row in enumerate(rows):
         xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
         rates = [row["success"][task] for task in tasks]
-        bounds = [wilson_interval(round(r * n_episodes / 100), n_episodes) for r in rates]
-        yerr = [[r - 100 * low for r, (low, _) in zip(rates, bounds, strict=True)], [100 * high - r for r, (_, high) in zip(rates, bounds, strict=True)]]
-        ax.bar(xs, rates, width, yerr=yerr, capsize=2, error_kw={"linewidth": 0.8}, label=row["label"])
+        bounds = [percent_interval(r, n_episodes) for r in rates]
+        ax.bar(xs, rates, width, yerr=_error_bars(rates, bounds), capsize=2, error_kw={"linewidth": 0.8}, label=row["label"])
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel(f"success % ({n_episodes} episodes)")
     ax.set_ylim(0, 100)
@@ -43,6 +42,11 @@ def plot_latency(rows: list[tuple[str, float, float]], path: Path, title: str) -
     _save(fig, path)
 
 
+def _error_bars(rates: list[float], bounds: list[tuple[float, float]]) -> list[list[float]]:
+    """matplotlib's yerr (below, above) from rates and their (low, high) intervals, all in %."""
+    return [[r - low for r, (low, _) in zip(rates, bounds, strict=True)], [high - r for r, (_, high) in zip(rates, bounds, strict=True)]]
+
+
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -58,9 +62,8 @@ def plot_curve(points: list[dict], tasks: list[str], path: Path, title: str) -> 
     minutes = [p["minutes"] for p in points]
     for task in tasks:
         rates = [100 * p["wins"][task] / p["n"] for p in points]
-        bounds = [wilson_interval(p["wins"][task], p["n"]) for p in points]
-        errors = [[r - 100 * lo for r, (lo, _) in zip(rates, bounds, strict=True)], [100 * hi - r for r, (_, hi) in zip(rates, bounds, strict=True)]]
-        ax.errorbar(minutes, rates, yerr=errors, marker="o", capsize=3, label=task)
+        bounds = [tuple(100 * b for b in wilson_interval(p["wins"][task], p["n"])) for p in points]
+        ax.errorbar(minutes, rates, yerr=_error_bars(rates, bounds), marker="o", capsize=3, label=task)
     ax.set_xlabel("training minutes (2 CPU cores)")
     ax.set_ylabel(f"success % ({points[0]['n']} episodes, 95% CI)")
     ax.set_ylim(0, 100)

@@ -61,8 +61,8 @@ class RecordConfig:
     action_noise: float = 0.0
     # Give up on a task after this many episode attempts per kept episode.
     max_attempts_per_episode: int = 3
-    # Processes recording tasks side by side (one task each; rendering is single-threaded), merged in
-    # task order: the dataset is the same as with one.
+    # Processes recording tasks side by side (one task each), merged in task order: the dataset is the
+    # same as with one.
     num_workers: int = 1
 
     def __post_init__(self):
@@ -120,7 +120,6 @@ def record_tasks(cfg: RecordConfig, tasks: list[str], root: Path, report: Callab
     """Record ``tasks`` in order into a new dataset at ``root``; ``report(None)`` after each kept
     episode and ``report(line)`` for each task's summary."""
     env_cfg: FetchEnvConfig = cfg.env
-    datasets.disable_progress_bars()  # LeRobot writes each PNG episode through datasets.map: one bar per episode
     dataset = LeRobotDataset.create(
         repo_id=cfg.repo_id,
         fps=env_cfg.fps,
@@ -165,12 +164,14 @@ def record_tasks(cfg: RecordConfig, tasks: list[str], root: Path, report: Callab
 
 
 def _record_shard(cfg: RecordConfig, task: str, root: Path, reports: queue.Queue) -> None:
-    quiet_video_encoders()  # a spawned worker starts without the parent's settings
+    # A spawned worker starts without the parent's settings.
+    quiet_video_encoders()
+    datasets.disable_progress_bars()
     record_tasks(cfg, [task], root, reports.put)
 
 
 def _record_in_parallel(cfg: RecordConfig, tasks: list[str], root: Path, workers: int, report: Callable) -> None:
-    """One worker process per task (each renders on its own core), each into its own dataset, then
+    """One worker process per task, each into its own dataset, then
     LeRobot's aggregation merges them in task order: the same episodes, in the same order, as one process."""
     shards = Path(tempfile.mkdtemp(prefix=f".{root.name}-shards-", dir=root.parent))
     try:
@@ -196,7 +197,8 @@ def _record_in_parallel(cfg: RecordConfig, tasks: list[str], root: Path, workers
 
 
 def record(cfg: RecordConfig) -> LeRobotDatasetMetadata:
-    datasets.disable_progress_bars()  # also the merge's, which reads every shard through datasets
+    # LeRobot writes each PNG episode through datasets.map (one bar per episode); the merge reads every shard so too.
+    datasets.disable_progress_bars()
     tasks = parse_tasks(cfg.tasks)
     root = cfg.dataset_root
     _prepare_root(root, cfg.overwrite)

@@ -15,6 +15,12 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def percent_interval(percent: float, n: int) -> tuple[float, float]:
+    """The 95% interval, in %, of a success rate given in % over n episodes (lerobot-eval's pc_success)."""
+    low, high = wilson_interval(round(percent * n / 100), n)
+    return 100 * low, 100 * high
+
+
 def format_success(successes: int, n: int) -> str:
     """'42.0% [29.4, 55.8] (21/50)': the rate, its 95% interval and the counts."""
     low, high = wilson_interval(successes, n)
