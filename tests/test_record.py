@@ -85,6 +85,26 @@ def test_recorded_frames_match_the_live_env(recorded):
         env.close()
 
 
+def test_reach_records_a_block_where_push_draws_one_so_the_stats_describe_real_blocks(recorded):
+    """Reach has no block. Zeros there made a mixed recording's block std ~0.5 m, so the normaliser squeezed
+    the real blocks' spread to a sliver and the auxiliary loss could not place them within a centimetre."""
+    cfg, root = recorded
+    dataset = LeRobotDataset(cfg.repo_id, root=root)
+    positions, tasks = episode_arrays(dataset, OBS_ENV_STATE), episode_arrays(dataset, "task_index")
+    reach = tasks == dataset.meta.tasks.loc[TASKS["reach"].description, "task_index"]
+    assert reach.any() and (~reach).any()
+    env = FetchEnv("push", **cfg.env.gym_kwargs)
+    try:
+        env.reset(seed=0)
+        centre, spread, rest_z = env._sim.initial_gripper_xpos[:2], env._sim.obj_range, env._sim.height_offset
+    finally:
+        env.close()
+    assert np.all(np.abs(positions[reach, :2] - centre) <= spread)
+    np.testing.assert_allclose(positions[reach, 2], rest_z, atol=2e-3)
+    block_std = np.asarray(dataset.meta.stats[OBS_ENV_STATE]["std"][:2])
+    assert np.all(block_std < spread), block_std  # the spread of real blocks, not of "block or no block"
+
+
 def test_same_seed_gives_the_same_dataset(recorded, tmp_path):
     cfg, root = recorded
     again = tmp_path / "again"

@@ -77,6 +77,14 @@ EXTERNAL_VIEW = (np.array([0.0, 0.55, 0.5]), np.array([0.0, 0.0, 0.0]))
 EXTERNAL_FOVY = 42.0
 
 
+# Reach has no block; its frames record one at the centre of the region push and pick_and_place draw
+# theirs from (below the gripper's start, resting on the table: gymnasium-robotics' initial grip xy and
+# height_offset). In a mixed recording the positions' statistics, which normalise the auxiliary target,
+# then describe real blocks: with zeros there the block's std was 57 cm instead of 9, and the perception
+# loss too weak (about 36x) to place a block within a centimetre (docs/main_job.md, row M).
+NO_BLOCK_POSITION = np.array([1.342, 0.749, 0.425])
+
+
 @dataclass(frozen=True)
 class SimState:
     """Privileged simulator state for scripted experts (never shown to the policy)."""
@@ -87,8 +95,8 @@ class SimState:
 
     @property
     def positions(self) -> np.ndarray:
-        """(6,) float32 [block, goal] as named by POSITION_NAMES (block zeros when there is none)."""
-        block = self.object_pos if self.object_pos is not None else np.zeros(3)
+        """(6,) float32 [block, goal] as named by POSITION_NAMES (for reach, NO_BLOCK_POSITION)."""
+        block = self.object_pos if self.object_pos is not None else NO_BLOCK_POSITION
         return np.concatenate([block, self.goal]).astype(np.float32)
 
 

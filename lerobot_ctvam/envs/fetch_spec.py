@@ -29,7 +29,7 @@ STATE_NAMES = [
     "finger_r_vel", "finger_l_vel",
 ]  # fmt: skip
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
-# SimState.positions: block centre and goal (metres, world frame); the block is zeros for reach.
+# SimState.positions: block centre and goal (metres, world frame); reach's block is fetch.NO_BLOCK_POSITION.
 POSITION_NAMES = ["block_x", "block_y", "block_z", "goal_x", "goal_y", "goal_z"]
 
 
