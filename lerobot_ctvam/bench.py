@@ -6,6 +6,7 @@
     ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
     ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
     ctvam-bench rollout --policy.path=DIR   # lerobot-rollout on the simulated robot: sync vs RTC engine modes
+    ctvam-bench perception --policy.path=DIR --dataset.root=DIR  # the perception head's error per target dimension
 
 Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
 7-D action); success and ablations train on a recorded Fetch dataset (see bench_budget.py). All use
@@ -42,7 +43,7 @@ from lerobot.utils.constants import (
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from lerobot_ctvam import bench_budget, bench_rollout, learning_curve
+from lerobot_ctvam import bench_budget, bench_rollout, learning_curve, perception_check
 from lerobot_ctvam.bench_plots import plot_latency, plot_success
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.flow import euler_sample, uniform_noise
@@ -392,8 +393,16 @@ def build_parser() -> argparse.ArgumentParser:
     curve.add_argument("--overlap", type=int, default=4)
     curve.add_argument("--title", default="CT-VAM small on Fetch: async FCI success against training time")
     curve.add_argument("--output_dir", default="outputs/curve")
+    perception = sub.add_parser("perception", help="the perception head's error on a dataset's frames, per task and target dimension")
+    perception.add_argument("--policy.path", dest="policy_path", required=True, help="a checkpoint trained with --policy.aux_target_key")
+    perception.add_argument("--dataset.repo_id", dest="dataset_repo_id", default="local/fetch_mt")
+    perception.add_argument("--dataset.root", dest="dataset_root", required=True, help="e.g. held-out episodes from ctvam-record --positions=true")
+    perception.add_argument("--batch_size", type=int, default=32)
+    perception.add_argument("--unit", default="cm", help="the unit the table prints in")
+    perception.add_argument("--unit_scale", type=float, default=100.0, help="dataset units to --unit (ctvam-record stores metres)")
+    perception.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/perception/table.md")
     bench_rollout.add_rollout_args(sub)
-    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["rollout"]):
+    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["rollout"], perception):
         add_docs_arg(p)
     return parser
 
@@ -413,6 +422,9 @@ def main() -> None:
         table = bench_train_throughput(args.batch_size, args.repeats)
     elif args.bench == "rollout":
         table = bench_rollout.bench_rollout(args)
+    elif args.bench == "perception":
+        errors = perception_check.perception_errors(args.policy_path, args.dataset_repo_id, args.dataset_root, args.batch_size)
+        table = perception_check.table(errors, args.unit_scale, args.unit)
     elif args.bench == "success":
         budget = "an equal wall-clock training budget" if name.endswith("_minutes") else "an equal training budget"
         table = bench_equal_budget(args, bench_budget.POLICIES, f"Fetch success at {budget}", name, out)
