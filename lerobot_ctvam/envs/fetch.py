@@ -81,7 +81,7 @@ EXTERNAL_FOVY = 42.0
 # theirs from (below the gripper's start, resting on the table: gymnasium-robotics' initial grip xy and
 # height_offset). In a mixed recording the positions' statistics, which normalise the auxiliary target,
 # then describe real blocks: with zeros there the block's std was 57 cm instead of 9, and the perception
-# loss too weak (about 36x) to place a block within a centimetre (docs/main_job.md, row M).
+# loss too weak (about 36x) to place a block within a centimetre (docs/main_job.md, "What it reached").
 NO_BLOCK_POSITION = np.array([1.342, 0.749, 0.425])
 
 
