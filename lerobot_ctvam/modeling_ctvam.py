@@ -196,11 +196,35 @@ class CTVAMPolicy(PreTrainedPolicy):
 
     # ----- training -----------------------------------------------------------------------------
 
-    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+    def _with_time_axis(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """A checked, preprocessed dataset batch whose history keys carry the T axis."""
         with_time = self.config.n_obs_steps > 1
         self._check_inputs(batch, with_time)
         if not with_time:  # LeRobot drops the T axis when n_obs_steps == 1
             batch = {**batch, **{k: batch[k][:, None] for k in self._history_keys}}
+        return batch
+
+    def _aux_target(self, batch: dict[str, Tensor]) -> Tensor:
+        """The newest frame's aux_target_key vector (B, d_t) of a dataset batch."""
+        if self.config.aux_target_key not in batch:
+            raise KeyError(
+                f"aux_target_key '{self.config.aux_target_key}' is not in the training batch; record it "
+                "(ctvam-record --positions=true) or unset --policy.aux_target_key."
+            )
+        target = batch[self.config.aux_target_key]
+        return target[:, -1] if target.dim() == 3 else target
+
+    def perceive(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The perception head's estimate of aux_target_key and the target itself, both (B, d_t) and
+        normalised, for a preprocessed dataset batch (ctvam-bench perception)."""
+        if not self.config.aux_target_key:
+            raise ValueError("This CT-VAM was trained without --policy.aux_target_key: it has no perception head.")
+        batch = self._with_time_axis(batch)
+        _, perceived = self.model._encode(self._observation(batch))
+        return perceived, self._aux_target(batch)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        batch = self._with_time_axis(batch)
         if self.training:
             cameras = [k for k in (self.primary_key, self.wrist_key) if k is not None]
             batch = {**batch, **{k: random_shift(batch[k], self.config.image_random_shift) for k in cameras}}
@@ -210,15 +234,7 @@ class CTVAMPolicy(PreTrainedPolicy):
             raise ValueError(
                 f"'{ACTION}' has shape {tuple(actions.shape)}; expected (B, {self.config.chunk_size}, {self.action_dim})."
             )
-        aux_target = None
-        if self.config.aux_target_key:
-            if self.config.aux_target_key not in batch:
-                raise KeyError(
-                    f"aux_target_key '{self.config.aux_target_key}' is not in the training batch; record it "
-                    "(ctvam-record --positions=true) or unset --policy.aux_target_key."
-                )
-            aux_target = batch[self.config.aux_target_key]
-            aux_target = aux_target[:, -1] if aux_target.dim() == 3 else aux_target  # the newest frame's
+        aux_target = self._aux_target(batch) if self.config.aux_target_key else None
         loss, aux = self.model.loss(obs, actions, batch.get("action_is_pad"), reduction=reduction, aux_target=aux_target)
         info = {"loss": loss.detach().mean().item(), **self.model.gate_values()}
         if aux is not None:

@@ -42,14 +42,9 @@ def perception_errors(policy_path: str, repo_id: str, root: str, batch_size: int
     errors, targets, tasks, first = [], [], [], []
     with torch.no_grad():
         for raw in tqdm(loader, desc="perception", unit="batch"):
-            batch = preprocessor(raw)
-            if config.n_obs_steps == 1:  # LeRobot drops the time axis then; the model wants it
-                batch = {**batch, **{k: batch[k][:, None] for k in policy._history_keys}}
-            _, perceived = policy.model._encode(policy._observation(batch))
-            target = batch[key][:, -1] if batch[key].dim() == 3 else batch[key]
+            perceived, target = policy.perceive(preprocessor(raw))
             errors.append((perceived - target).double().numpy() * scale)
-            raw_target = raw[key][:, -1] if raw[key].dim() == 3 else raw[key]
-            targets.append(raw_target.double().numpy())
+            targets.append(target.double().numpy() * scale)  # its spread in dataset units (the mean drops out)
             tasks += raw["task"]
             first.append((raw["frame_index"] == 0).numpy())
     errors, targets, first = np.concatenate(errors), np.concatenate(targets), np.concatenate(first)
