@@ -26,13 +26,12 @@ echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((4 
 echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
 # One torch thread: the data-loader worker decodes the frames on the other core.
 # aux_target_key: the encoder also learns to predict the block and goal positions (sim-only data; the
-# policy itself runs on pixels, state and task). A convolutional stem instead of the linear patchify and
-# no random shift: both let the encoder place the block more precisely (docs/main_job.md, rows J-L).
+# policy itself runs on pixels, state and task). The small preset's convolutional stem and no random
+# shift let the encoder place the block precisely (docs/main_job.md, rows J-L).
 # A checkpoint every quarter for the learning curve.
 OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     --policy.optimizer_lr=3e-4 --policy.optimizer_lr_backbone=3e-4 \
     --policy.aux_target_key=observation.environment_state \
-    --policy.backbone_conv_stem=true --policy.image_random_shift=0 \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \
     --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" | stdbuf -oL tr '\r' '\n' \

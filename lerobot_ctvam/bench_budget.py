@@ -43,7 +43,7 @@ POLICIES = {
         "CT-VAM (small)",
         [
             "--policy.type=ctvam", "--policy.preset=small", "--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4",
-            f"--policy.aux_target_key={OBS_ENV_STATE}", "--policy.backbone_conv_stem=true", "--policy.image_random_shift=0",
+            f"--policy.aux_target_key={OBS_ENV_STATE}",
         ],
     ),
     "diffusion": Entry(

@@ -61,13 +61,15 @@ PRESETS: dict[str, dict] = {
         backbone_hidden_act="gelu",
         backbone_patch_size=12,
         backbone_num_registers=4,
-        backbone_conv_stem=False,
+        # The main job's recipe (docs/main_job.md, push rows J-L): a conv stem and no random shift place
+        # the block more precisely than the patchify and the 4 px shift.
+        backbone_conv_stem=True,
         visual_layers=[1, 2],
         dim_model=96,
         n_heads=4,
         dim_feedforward=384,
         n_fusion_blocks=1,
-        image_random_shift=4,
+        image_random_shift=0,
     ),
 }
 
@@ -98,7 +100,8 @@ class CTVAMConfig(PreTrainedConfig):
         backbone_config: the whole transformers DINOv3 config of a pretrained backbone, written when its
             weights are loaded so that the checkpoint rebuilds exactly that architecture. Not set by hand.
         backbone_conv_stem: replace the ViT's patchify by a stack of strided 3x3 convolutions (same token
-            grid), for backbones trained from scratch; refused with pretrained weights.
+            grid), for backbones trained from scratch (the small preset's default); refused with pretrained
+            weights, which keep their patch embedding when the preset would set it.
         visual_layers: 1-based backbone layers tapped as visual memories, one per decoder layer, so the
             decoder depth is len(visual_layers).
         dim_model: policy width d. n_heads: attention heads of the decoder and the fusion.
@@ -216,6 +219,9 @@ class CTVAMConfig(PreTrainedConfig):
         super().__post_init__()
         if self.preset not in PRESETS:
             raise ValueError(f"Unknown CT-VAM preset '{self.preset}'. Choose one of {sorted(PRESETS)}.")
+        # A pretrained backbone keeps its own patch embedding; a preset's conv stem is for training from scratch.
+        if self.backbone_conv_stem is None and self.vision_backbone is not None:
+            self.backbone_conv_stem = False
         for name, value in PRESETS[self.preset].items():
             if getattr(self, name) is None:
                 setattr(self, name, list(value) if isinstance(value, list) else value)

@@ -168,6 +168,13 @@ def test_conv_stem_with_pretrained_weights_is_refused():
         tiny_config(backbone_conv_stem=True, vision_backbone="facebook/dinov3-vits16plus-pretrain-lvd1689m")
 
 
+def test_small_preset_trains_with_the_conv_stem_unless_its_backbone_is_pretrained():
+    # The main job's recipe is the preset's; a pretrained backbone keeps its patch embedding (no error
+    # for a flag the user did not set).
+    assert (tiny_config().backbone_conv_stem, tiny_config().image_random_shift) == (True, 0)
+    assert not tiny_config(vision_backbone="facebook/dinov3-vits16plus-pretrain-lvd1689m").backbone_conv_stem
+
+
 def test_keypoints_join_the_dense_stream_as_tokens_per_view_frame_and_layer():
     torch.manual_seed(0)
     plain = CTVAMPolicy(tiny_config(n_obs_steps=2)).model
