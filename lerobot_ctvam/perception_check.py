@@ -37,7 +37,10 @@ def perception_errors(policy_path: str, repo_id: str, root: str, batch_size: int
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=policy_path)
     normalizer = next(step for step in preprocessor.steps if isinstance(step, NormalizerProcessorStep))
     scale = np.asarray(normalizer.stats[key]["std"], dtype=np.float64) + normalizer.eps
-    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
+    # Frames stored as images decode no video: naming PyAV skips LeRobot's torchcodec probe and its page
+    # of warnings on machines where torchcodec's FFmpeg libraries are missing (as the recorder does).
+    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(config, meta),
+                             video_backend=None if meta.video_keys else "pyav")
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
     errors, targets, tasks, first = [], [], [], []
     with torch.no_grad():
