@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
 STEPS="${CTVAM_STEPS:-6000}"          # about 20 minutes on two fast CPU cores (docs/main_job.md)
-EPISODES="${CTVAM_EPISODES:-200}"     # expert demonstrations per task (reach: 4x, its episodes are short)
+EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
 
 bash examples/setup_venv.sh
@@ -17,10 +17,12 @@ rm -rf "$OUT/train" "$OUT/eval"
 mkdir -p "$OUT"
 start=$SECONDS
 
-echo "== [1/3] recording $EPISODES expert episodes per task ($TASKS; reach $((4 * EPISODES))) -> $OUT/data"
+echo "== [1/3] recording expert episodes: reach $((4 * EPISODES)), push $((3 * EPISODES)), pick_and_place $((2 * EPISODES)) -> $OUT/data"
 # PNG frames (no codec blur on the block's edges) and the block and goal positions as a training-only target.
 # Two recording processes (tasks side by side), merged into the same dataset as one would write.
-"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$EPISODES" --episodes="{reach: $((4 * EPISODES))}" \
+# Push gets the most: its expert needs the block placed within a centimetre (docs/main_job.md).
+"$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$((3 * EPISODES))" \
+    --episodes="{reach: $((4 * EPISODES)), pick_and_place: $((2 * EPISODES))}" \
     --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=2
 
 echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
