@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-6000}"          # 31 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
+STEPS="${CTVAM_STEPS:-3000}"          # about 16 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
 
@@ -29,10 +29,10 @@ echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
 # One torch thread: the data-loader worker decodes the frames on the other core.
 # aux_target_key: the encoder also learns to predict the block and goal positions (sim-only data; the
 # policy itself runs on pixels, state and task). The small preset's convolutional stem and no random
-# shift let the encoder place the block precisely (docs/main_job.md, rows J-L).
+# shift let the encoder place the block precisely (docs/main_job.md, rows J-L); its lr 1e-3 (instead of
+# 3e-4) doubled push.
 # A checkpoint every quarter for the learning curve.
 OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
-    --policy.optimizer_lr=3e-4 --policy.optimizer_lr_backbone=3e-4 \
     --policy.aux_target_key=observation.environment_state \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \

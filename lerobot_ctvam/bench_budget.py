@@ -38,14 +38,9 @@ class Entry:
 # episode) and samples with DDIM in 8 steps, as the paper compares. No entry augments its images (CT-VAM's
 # recipe has no random shift; diffusion's random crop is off by default).
 POLICIES = {
-    # The main job's recipe (docs/main_job.md): the sim-only block and goal positions as a training target.
-    "ctvam": Entry(
-        "CT-VAM (small)",
-        [
-            "--policy.type=ctvam", "--policy.preset=small", "--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4",
-            f"--policy.aux_target_key={OBS_ENV_STATE}",
-        ],
-    ),
+    # The main job's recipe (docs/main_job.md): the small preset (conv stem, no random shift, lr 1e-3) and the
+    # sim-only block and goal positions as a training target.
+    "ctvam": Entry("CT-VAM (small)", ["--policy.type=ctvam", "--policy.preset=small", f"--policy.aux_target_key={OBS_ENV_STATE}"]),
     "diffusion": Entry(
         "Diffusion",
         [

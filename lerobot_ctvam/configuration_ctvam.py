@@ -48,6 +48,8 @@ PRESETS: dict[str, dict] = {
         dim_feedforward=2048,
         n_fusion_blocks=3,
         image_random_shift=0,
+        optimizer_lr=1e-4,
+        optimizer_lr_backbone=1e-4,
     ),
     # A 2-layer DINOv3-architecture ViT at 96 px with 12 px patches (an 8 x 8 grid) and a 2-layer decoder
     # at d=96: trained from scratch on two CPU cores in the main job (examples/main_job.sh).
@@ -70,6 +72,10 @@ PRESETS: dict[str, dict] = {
         dim_feedforward=384,
         n_fusion_blocks=1,
         image_random_shift=0,
+        # A model this small, trained from scratch, learns push twice as well in the main job's 6000 steps
+        # at 1e-3 as at 3e-4 (docs/main_job.md, "What it reached").
+        optimizer_lr=1e-3,
+        optimizer_lr_backbone=1e-3,
     ),
 }
 
@@ -81,7 +87,7 @@ class CTVAMConfig(PreTrainedConfig):
 
     Args:
         preset: "paper" (DINOv3 ViT-S+/16, 68M parameters) or "small" (CPU-trainable). Fills every
-            architecture field left at None.
+            architecture and learning-rate field left at None.
         n_obs_steps: observation history T_o (frames of each camera and of the state).
         chunk_size: action chunk length H.
         n_action_steps: actions executed from each chunk by `select_action` before a new chunk is sampled.
@@ -129,6 +135,9 @@ class CTVAMConfig(PreTrainedConfig):
             ends within 1-5 steps) only the padding teaches them anything.
         image_random_shift: training-only augmentation: each sample's camera images move by a random
             integer offset of up to this many pixels (replicate-padded; DrQ's random shift). 0 disables it.
+        optimizer_lr / optimizer_lr_backbone: AdamW's peak learning rate of the policy and of the backbone
+            (warm-up, then cosine to zero); None takes the preset's: 1e-4 for the paper preset, 1e-3 for the
+            small one, which trains from scratch.
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
         inference_backend: what runs sampling at inference: "torch" (this module), "openvino" (OpenVINO's CPU
@@ -208,8 +217,8 @@ class CTVAMConfig(PreTrainedConfig):
 
     # Training preset
     image_random_shift: int | None = None
-    optimizer_lr: float = 1e-4
-    optimizer_lr_backbone: float = 1e-4
+    optimizer_lr: float | None = None
+    optimizer_lr_backbone: float | None = None
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
     # Linear warm-up, then cosine annealing to zero over the rest of --steps.
@@ -226,6 +235,9 @@ class CTVAMConfig(PreTrainedConfig):
             if getattr(self, name) is None:
                 setattr(self, name, list(value) if isinstance(value, list) else value)
 
+        for name in ("optimizer_lr", "optimizer_lr_backbone"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})."

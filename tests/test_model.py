@@ -7,6 +7,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from conftest import tiny_batch, tiny_config
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.flow import euler_sample
 from lerobot_ctvam.fusion import WristQueryFusion
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
@@ -173,6 +174,19 @@ def test_small_preset_trains_with_the_conv_stem_unless_its_backbone_is_pretraine
     # for a flag the user did not set).
     assert (tiny_config().backbone_conv_stem, tiny_config().image_random_shift) == (True, 0)
     assert not tiny_config(vision_backbone="facebook/dinov3-vits16plus-pretrain-lvd1689m").backbone_conv_stem
+
+
+def test_learning_rates_come_from_the_preset_unless_given():
+    # The small preset trains from scratch at 1e-3 (the main job's recipe); the paper preset keeps 1e-4.
+    small, paper = CTVAMConfig(preset="small"), CTVAMConfig(preset="paper")
+    assert (small.optimizer_lr, small.optimizer_lr_backbone) == (1e-3, 1e-3)
+    assert (paper.optimizer_lr, paper.optimizer_lr_backbone) == (1e-4, 1e-4)
+    assert small.get_optimizer_preset().lr == 1e-3
+    given = CTVAMPolicy(tiny_config(optimizer_lr=3e-4, optimizer_lr_backbone=2e-4))
+    assert given.config.get_optimizer_preset().lr == 3e-4
+    assert [group.get("lr") for group in given.get_optim_params()] == [None, 2e-4]  # None: the optimizer's lr
+    with pytest.raises(ValueError, match="optimizer_lr must be positive"):
+        CTVAMConfig(preset="small", optimizer_lr=0.0)
 
 
 def test_keypoints_join_the_dense_stream_as_tokens_per_view_frame_and_layer():
