@@ -6,13 +6,16 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-3000}"          # about 16 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
+STEPS="${CTVAM_STEPS:-6000}"          # 30-34 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
 
 bash examples/setup_venv.sh
 BIN="${CTVAM_VENV:-$HOME/.venvs/ctvam}/bin"
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHONUNBUFFERED=1  # progress lines as they come
+# LeRobot switches datasets' progress bars back on after each load (SuppressProgressBars), and merging the
+# recording's shards would print hundreds of them; the env var has priority, the filter drops its warning.
+export HF_DATASETS_DISABLE_PROGRESS_BARS=1 PYTHONWARNINGS="ignore:Cannot enable progress bars"
 rm -rf "$OUT/train" "$OUT/eval"
 mkdir -p "$OUT"
 start=$SECONDS
