@@ -73,7 +73,7 @@ PRESETS: dict[str, dict] = {
         n_fusion_blocks=1,
         image_random_shift=0,
         # A model this small, trained from scratch, learns push twice as well in the main job's 6000 steps
-        # at 1e-3 as at 3e-4 (docs/main_job.md, "What it reached").
+        # at 1e-3 as at 3e-4 (docs/main_job.md, "The learning rate").
         optimizer_lr=1e-3,
         optimizer_lr_backbone=1e-3,
     ),
