@@ -6,7 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-6000}"          # 30-34 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
+STEPS="${CTVAM_STEPS:-4500}"          # 17-23 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
+LR="${CTVAM_LR:-2e-3}"                # for 4500 steps; the extended recipe is 6000 steps at 1e-3, the preset's
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
 
@@ -23,21 +24,23 @@ start=$SECONDS
 
 echo "== [1/3] recording expert episodes: reach $((4 * EPISODES)), push $((3 * EPISODES)), pick_and_place $((2 * EPISODES)) -> $OUT/data"
 # PNG frames (no codec blur on the block's edges) and the block and goal positions as a training-only target.
-# Two recording processes (tasks side by side), merged into the same dataset as one would write.
+# One recording process per task, sharing the two cores (with two, one records reach and then
+# pick_and_place while the other records push), merged into the same dataset as one process writes.
 # Push gets the most: its expert needs the block placed within a centimetre (docs/main_job.md).
 "$BIN/ctvam-record" --env.type=fetch --tasks="$TASKS" --episodes_per_task="$((3 * EPISODES))" \
     --episodes="{reach: $((4 * EPISODES)), pick_and_place: $((2 * EPISODES))}" \
-    --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=2
+    --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=3
 
-echo "== [2/3] training CT-VAM (small preset, $STEPS steps) -> $OUT/train"
+echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR) -> $OUT/train"
 # One torch thread: the data-loader worker decodes the frames on the other core.
 # aux_target_key: the encoder also learns to predict the block and goal positions (sim-only data; the
 # policy itself runs on pixels, state and task). The small preset's convolutional stem and no random
-# shift let the encoder place the block precisely (docs/main_job.md, rows J-L); its lr 1e-3 (instead of
-# 3e-4) doubled push.
+# shift let the encoder place the block precisely (docs/main_job.md, rows J-L). lr 2e-3 for 4500 steps
+# (the preset's 1e-3 needs 6000 steps for push; 3e-3 pushed worse): docs/main_job.md, "4500 steps".
 # A checkpoint every quarter for the learning curve.
 OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     --policy.aux_target_key=observation.environment_state \
+    --policy.optimizer_lr="$LR" --policy.optimizer_lr_backbone="$LR" \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \
     --output_dir="$OUT/train" --wandb.enable=false 2>&1 | tee "$OUT/train.log" | stdbuf -oL tr '\r' '\n' \
