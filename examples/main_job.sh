@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-4500}"          # 17-23 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
+STEPS="${CTVAM_STEPS:-4500}"          # 22 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
 LR="${CTVAM_LR:-2e-3}"                # for 4500 steps; the extended recipe is 6000 steps at 1e-3, the preset's
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
@@ -36,7 +36,7 @@ echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR) -> $OUT/tr
 # aux_target_key: the encoder also learns to predict the block and goal positions (sim-only data; the
 # policy itself runs on pixels, state and task). The small preset's convolutional stem and no random
 # shift let the encoder place the block precisely (docs/main_job.md, rows J-L). lr 2e-3 for 4500 steps
-# (the preset's 1e-3 needs 6000 steps for push; 3e-3 pushed worse): docs/main_job.md, "4500 steps".
+# (at the preset's 1e-3 push needs the 6000 steps; 3e-3 pushed worse): docs/main_job.md, "4500 steps".
 # A checkpoint every quarter for the learning curve.
 OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     --policy.aux_target_key=observation.environment_state \
