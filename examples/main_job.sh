@@ -37,7 +37,9 @@ echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR) -> $OUT/tr
 # policy itself runs on pixels, state and task). The small preset's convolutional stem and no random
 # shift let the encoder place the block precisely (docs/main_job.md, rows J-L). lr 2e-3 for 4500 steps
 # (at the preset's 1e-3 push needs the 6000 steps; 3e-3 pushed worse): docs/main_job.md, "4500 steps".
-# A checkpoint every quarter for the learning curve.
+# A checkpoint every quarter for the learning curve. glibc's malloc keeps freed memory instead of handing it
+# back to the kernel and faulting it in again at every step (docs/benchmarks.md, b).
+GLIBC_TUNABLES=glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=4294967296 \
 OMP_NUM_THREADS=1 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     --policy.aux_target_key=observation.environment_state \
     --policy.optimizer_lr="$LR" --policy.optimizer_lr_backbone="$LR" \
