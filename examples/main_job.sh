@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="$(realpath -m "${1:-outputs/main_job}")"
 TASKS=reach,push,pick_and_place
-STEPS="${CTVAM_STEPS:-4500}"          # 22 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
+STEPS="${CTVAM_STEPS:-4500}"          # 19-22 minutes of training on a 2-core AMD EPYC (docs/main_job.md)
 LR="${CTVAM_LR:-2e-3}"                # for 4500 steps; the extended recipe is 6000 steps at 1e-3, the preset's
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
