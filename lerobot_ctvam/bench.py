@@ -18,6 +18,7 @@ copies the plots next to it.
 
 import argparse
 import multiprocessing
+import os
 import platform
 import re
 import resource
@@ -152,11 +153,23 @@ def flops_of(fn: Callable) -> int:
     return counter.get_total_flops()
 
 
-def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
-    """GFLOP/s of an n x n matmul on this machine, measured now."""
+def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10, budget_s: float = 10.0) -> tuple[float, int]:
+    """(GFLOP/s, size) of an n x n matmul on this machine, measured now; at 512 x 512 where this dtype is
+    so slow (bf16 emulated on a CPU without bf16 units: about 1 GFLOP/s) that n x n would take minutes."""
+    small = torch.randn(512, 512, dtype=dtype)
+    if min(timed(lambda: small @ small, 2)) * (n / 512) ** 3 * (repeats + 1) > budget_s:
+        n = 512
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     best = min(timed(lambda: a @ b, repeats))
-    return 2 * n**3 / best / 1e9
+    return 2 * n**3 / best / 1e9, n
+
+
+def bf16_emulated(peak32: float, peak16: float) -> str | None:
+    """Why bf16 rows are not run, if this CPU's bf16 matmuls are emulated (a tenth of fp32's rate or less:
+    a bf16 row of the paper preset would take tens of minutes); None where bf16 runs natively or nearly."""
+    if peak16 > peak32 / 10:
+        return None
+    return f"bf16 matmuls run at {peak16:.1f} GFLOP/s on this CPU against fp32's {peak32:.0f} (no bf16 units)"
 
 
 def p95(values: list[float]) -> float:
@@ -183,6 +196,7 @@ def backend_of(name: str) -> str:
 
 def latency_row(name: str, image: int, repeats: int) -> dict:
     """One row, measured in a fresh process (`bench_latency` runs each so), so peak RSS is the row's own."""
+    torch.manual_seed(0)  # the same weights in every process, so a cached graph's key matches
     with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
         start = time.perf_counter()
         policy = make_policy(name.split(",")[0] if name.startswith("ctvam") else name, image, Path(tmp))
@@ -213,12 +227,44 @@ def latency_row(name: str, image: int, repeats: int) -> dict:
     return row
 
 
+def run_row(name: str, image: int, repeats: int, spawn) -> dict:
+    with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as pool:
+        row = pool.submit(latency_row, name, image, repeats).result()
+    if "error" not in row:
+        row["startup"], row["rss"] = f"{row['startup_s']:.1f}", f"{row['rss_mib']:.0f}"
+    return row
+
+
+def cached_latency_row(name: str, image: int, repeats: int, spawn) -> dict:
+    """An OpenVINO row twice, in fresh processes sharing an empty LeRobot home (its graph cache)."""
+    home = os.environ.get("HF_LEROBOT_HOME")
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["HF_LEROBOT_HOME"] = tmp  # read by LeRobot when the spawned process imports it
+        try:
+            cold = run_row(name, image, repeats, spawn)
+            if "error" in cold:
+                return cold
+            row = run_row(name, image, repeats, spawn)
+        finally:
+            if home is None:
+                del os.environ["HF_LEROBOT_HOME"]
+            else:
+                os.environ["HF_LEROBOT_HOME"] = home
+    row["startup"] = f"{cold['startup_s']:.1f} / {row['startup_s']:.1f}"
+    row["rss"] = f"{cold['rss_mib']:.0f} / {row['rss_mib']:.0f}"
+    return row
+
+
 def bench_latency(repeats: int, img_dir: Path) -> str:
-    peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    (peak32, n32), (peak16, n16) = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    no_bf16 = bf16_emulated(peak32, peak16)
     lines = [
-        f"Matmul peak measured in the same run (2048 x 2048): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s.",
+        f"Matmul peak measured in the same run: fp32 {peak32:.0f} GFLOP/s ({n32} x {n32}), bf16 {peak16:.1f} "
+        f"GFLOP/s ({n16} x {n16}).",
         "Each row runs in a fresh process: start-up is building the policy plus its first chunk (OpenVINO's",
-        "conversion and compilation included), peak RSS that process's. Max abs: the normalised chunk against",
+        "conversion and compilation included), peak RSS that process's. OpenVINO rows run twice, each in a",
+        "fresh process: a cold start that converts the graphs and saves them, then one that compiles the saved",
+        "graphs (start-up and RSS: cold / cached; latency: the second). Max abs: the normalised chunk against",
         "eager torch fp32 on the same weights and noise.",
         "",
         "| policy | backend | images | params | chunk | median ms | p95 ms | GFLOP/chunk | GFLOP/s | % of peak "
@@ -228,9 +274,12 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
     bars, medians = [], {}
     spawn = multiprocessing.get_context("spawn")
     for name, image in tqdm(LATENCY_ROWS, desc="latency"):
-        with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as pool:
-            row = pool.submit(latency_row, name, image, repeats).result()
         backend = backend_of(name)
+        if no_bf16 and name.endswith("bf16 autocast"):
+            lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {no_bf16} | | | | | | | |")
+            continue
+        measure = run_row if backend == "torch" else cached_latency_row
+        row = measure(name, image, repeats, spawn)
         if "error" in row:
             lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {row['error']} | | | | | | | |")
             continue
@@ -240,7 +289,7 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         lines.append(
             f"| {name} | {backend} | 2 x {image} px | {row['params']:.1f}M | {row['horizon']} | {med * 1e3:.1f} "
             f"| {p95(row['times']) * 1e3:.1f} | {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% "
-            f"| {row['startup_s']:.1f} | {row['rss_mib']:.0f} | {parity} |"
+            f"| {row['startup']} | {row['rss']} | {parity} |"
         )
         bars.append((f"{name} ({image} px)", med * 1e3, p95(row["times"]) * 1e3))
         medians[name] = med
@@ -277,8 +326,13 @@ def bench_train_throughput(batch_size: int, repeats: int) -> str:
         "| policy | images | trainable params | s/step (median) | samples/s |",
         "|---|---|---|---|---|",
     ]
+    (peak32, _), (peak16, _) = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    no_bf16 = bf16_emulated(peak32, peak16)
     with tempfile.TemporaryDirectory() as tmp:
         for name, image in tqdm(THROUGHPUT_ROWS, desc="train throughput"):
+            if no_bf16 and name.endswith("bf16 autocast"):
+                lines.append(f"| {name} | 2 x {image} px | | not run: {no_bf16} | |")
+                continue
             policy = make_policy(name.removesuffix(" bf16 autocast"), image, Path(tmp)).train()
             params = [p for p in policy.parameters() if p.requires_grad]
             optim = torch.optim.AdamW(params, lr=1e-4)

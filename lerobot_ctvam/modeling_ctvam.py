@@ -22,7 +22,7 @@ from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest
 from lerobot_ctvam.flow import uniform_noise
 from lerobot_ctvam.inpainting import Inpainting, Join, join_for
 from lerobot_ctvam.model import CTVAM, Observation
-from lerobot_ctvam.openvino_backend import PRECISIONS, OpenVINOCTVAM
+from lerobot_ctvam.openvino_backend import PRECISIONS, OpenVINOCTVAM, graph_cache_root
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
 
 # Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3
@@ -259,7 +259,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         if self.config.inference_backend == "torch":
             return None
         if self._openvino is None:
-            self._openvino = OpenVINOCTVAM(self.model, PRECISIONS[self.config.inference_backend])
+            self._openvino = OpenVINOCTVAM(self.model, PRECISIONS[self.config.inference_backend], graph_cache_root())
         return self._openvino
 
     @torch.no_grad()

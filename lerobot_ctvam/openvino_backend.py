@@ -3,15 +3,25 @@
 The model's own split is kept: the encoder part (backbone, fusion, memory K/V) becomes one compiled
 OpenVINO model that runs once per chunk, one velocity step another that runs N_FE times; the Euler loop
 and the FCI/RTC overlap stay in Python (`CTVAM.sample` calls `encode` and `velocity` of this object).
-The graphs are converted from the torch model's current weights on first use, once per input shape.
+The graphs are converted from the torch model's current weights on first use, once per input shape, and
+kept as OpenVINO IR (XML + weights, no code) under $HF_LEROBOT_HOME/ctvam_openvino, keyed by a digest of
+the weights, the config and the code and library versions that make the graph: a later process with the
+same checkpoint compiles the saved IR instead of tracing the torch model again (the tracing is most of
+the start-up).
 """
 
+import hashlib
+import importlib
 import logging
+import os
 import time
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
+import transformers
+from lerobot.utils import constants
 from torch import Tensor, nn
 from transformers.utils import logging as hf_logging
 
@@ -70,10 +80,35 @@ def _openvino():
     return openvino
 
 
-class OpenVINOCTVAM:
-    """`encode` and `velocity` of a CTVAM, run by OpenVINO's CPU plugin at the given precision."""
+# The modules whose code defines the converted graphs: a change to any of them makes new graphs.
+GRAPH_MODULES = ("model", "tars", "fusion", "backbone", "flow", "openvino_backend")
 
-    def __init__(self, model: CTVAM, precision: str):
+
+def graph_cache_root() -> Path:
+    """Where converted graphs are kept between processes (LeRobot's home, as its datasets and hub cache)."""
+    return constants.HF_LEROBOT_HOME / "ctvam_openvino"
+
+
+def graph_key(model: CTVAM, precision: str) -> str:
+    """A digest of everything the converted graphs depend on: weights, config, code, library versions."""
+    digest = hashlib.sha256()
+    versions = (torch.__version__, transformers.__version__, _openvino().__version__)
+    for part in (repr(model.config), precision, *versions):
+        digest.update(part.encode())
+    for name in GRAPH_MODULES:
+        digest.update(Path(importlib.import_module(f"lerobot_ctvam.{name}").__file__).read_bytes())
+    for name, tensor in model.state_dict().items():
+        digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}".encode())
+        digest.update(tensor.detach().cpu().reshape(-1).contiguous().view(torch.uint8).numpy())
+    return digest.hexdigest()[:32]
+
+
+class OpenVINOCTVAM:
+    """`encode` and `velocity` of a CTVAM, run by OpenVINO's CPU plugin at the given precision.
+
+    cache_dir: where the converted graphs of these weights are saved and looked up (None: not kept)."""
+
+    def __init__(self, model: CTVAM, precision: str, cache_dir: Path | None = None):
         capabilities = _openvino().Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
         if precision == "bf16" and "BF16" not in capabilities:
             raise RuntimeError(
@@ -83,26 +118,64 @@ class OpenVINOCTVAM:
         self.model = model.eval()
         # One OpenVINO thread per torch intra-op thread, so OMP_NUM_THREADS=1 deployments stay on one core.
         self.properties = {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": torch.get_num_threads()}
+        self.precision = precision
+        self.cache_dir = cache_dir
+        self._graph_dir: Path | None = None  # cache_dir / graph_key(...), computed at the first compilation
         self._compiled: dict[tuple, object] = {}
-        self.startup_s = 0.0  # conversion and compilation time so far
+        self.startup_s = 0.0  # conversion (or IR loading) and compilation time so far
+        self.converted = 0  # graphs traced from the torch model (not loaded from the cache)
+
+    def _saved_graph(self, key: tuple) -> Path | None:
+        """The IR file of `key` for these weights (it may not exist yet); None without a cache."""
+        if self.cache_dir is None:
+            return None
+        if self._graph_dir is None:
+            self._graph_dir = self.cache_dir / graph_key(self.model, self.precision)
+        shapes = hashlib.sha256(repr(key[1:]).encode()).hexdigest()[:16]  # the input shapes, in a short name
+        return self._graph_dir / f"{key[0].replace(' ', '_')}-{shapes}.xml"
+
+    def _convert(self, make_module: Callable[[], nn.Module], inputs: tuple):
+        module = make_module()
+        verbosity = hf_logging.get_verbosity()
+        hf_logging.set_verbosity_error()  # tracing touches DINOv3's loss_type, which transformers notes
+        try:
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the tracer's notes on shape checks and deprecated calls
+                graph = _openvino().convert_model(module, example_input=inputs)
+        finally:
+            hf_logging.set_verbosity(verbosity)
+        self.converted += 1
+        return graph
+
+    @staticmethod
+    def _save(graph, path: Path) -> None:
+        """Write the IR so that a reader never sees half of it: the weights first, the XML last."""
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_name(f".{path.stem}.{os.getpid()}.xml")
+            _openvino().save_model(graph, partial, compress_to_fp16=False)
+            os.replace(partial.with_suffix(".bin"), path.with_suffix(".bin"))
+            os.replace(partial, path)
+        except OSError as error:  # a read-only home: run without keeping the graphs
+            logger.warning(
+                "CT-VAM: cannot keep the OpenVINO graph in %s (%s); it is converted again next time.", path.parent, error
+            )
 
     def _compile(self, key: tuple, make_module: Callable[[], nn.Module], inputs: tuple):
-        """The compiled graph for `key`; the wrapper module is only built when it must be converted."""
+        """The compiled graph for `key`: from the saved IR if these weights were converted before, else
+        traced from the torch model (the wrapper module is only built then) and saved."""
         if key not in self._compiled:
-            module = make_module()
-            ov = _openvino()
             start = time.perf_counter()
-            verbosity = hf_logging.get_verbosity()
-            hf_logging.set_verbosity_error()  # tracing touches DINOv3's loss_type, which transformers notes
-            try:
-                with torch.no_grad(), warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # the tracer's notes on shape checks and deprecated calls
-                    graph = ov.convert_model(module, example_input=inputs)
-            finally:
-                hf_logging.set_verbosity(verbosity)
-            self._compiled[key] = ov.compile_model(graph, "CPU", self.properties)
+            saved = self._saved_graph(key)
+            if saved is not None and saved.is_file():
+                graph, source = _openvino().Core().read_model(saved), f"loaded from {saved.parent}"
+            else:
+                graph, source = self._convert(make_module, inputs), "converted to OpenVINO"
+                if saved is not None:
+                    self._save(graph, saved)
+            self._compiled[key] = _openvino().compile_model(graph, "CPU", self.properties)
             self.startup_s += time.perf_counter() - start
-            logger.info("CT-VAM: %s converted to OpenVINO in %.1f s", key[0], time.perf_counter() - start)
+            logger.info("CT-VAM: %s %s in %.1f s", key[0], source, time.perf_counter() - start)
         return self._compiled[key]
 
     @staticmethod

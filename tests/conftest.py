@@ -1,10 +1,16 @@
 """Shared fixtures: a tiny LeRobot dataset written with LeRobotDataset.create, and tiny CT-VAM configs."""
 
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# LeRobot's home (where CT-VAM keeps converted OpenVINO graphs) is the test session's own, not the user's.
+os.environ["HF_LEROBOT_HOME"] = tempfile.mkdtemp(prefix="ctvam-tests-home-")
+atexit.register(shutil.rmtree, os.environ["HF_LEROBOT_HOME"], ignore_errors=True)
 
 import numpy as np
 import pytest

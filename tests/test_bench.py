@@ -54,6 +54,12 @@ def test_table_reports_per_task_and_mean_success(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
 
 
+def test_bf16_rows_are_left_out_only_where_bf16_matmuls_are_emulated():
+    assert "1.3 GFLOP/s" in bench.bf16_emulated(177.0, 1.3)  # AVX2 only: a bf16 chunk would take minutes
+    assert bench.bf16_emulated(129.0, 35.0) is None  # AVX-512 without BF16: slower than fp32, still measured
+    assert bench.bf16_emulated(334.0, 1394.0) is None  # AMX
+
+
 def test_step_seconds_reads_the_last_logged_interval():
     log = (
         "INFO step:20 smpl:320 loss:1.6 updt_s:0.766 data_s:5.913 smp/s:2\r"

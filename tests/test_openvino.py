@@ -8,7 +8,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from conftest import PRIMARY, tiny_batch, tiny_config
 from lerobot_ctvam.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.openvino_backend import OpenVINOCTVAM
+from lerobot_ctvam.openvino_backend import OpenVINOCTVAM, graph_cache_root
 
 H, D = 8, 4  # the tiny config's chunk and action dims
 HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
@@ -96,6 +96,63 @@ def test_a_loaded_checkpoint_runs_its_own_weights(tmp_path):
     fast = CTVAMPolicy.from_pretrained(tmp_path, config=config)
     obs, noise = observation(eager.config), uniform_noise((1, H, D))
     assert (chunk(eager, obs, noise) - chunk(fast, obs, noise)).abs().max() <= 1e-3
+
+
+def sampled(model, obs, noise, runtime=None) -> torch.Tensor:
+    with torch.no_grad():
+        return model.sample(obs, noise=noise.clone(), runtime=runtime)
+
+
+def test_saved_graphs_are_compiled_again_instead_of_traced(tmp_path, monkeypatch):
+    eager, _ = pair()
+    model = eager.model.eval()
+    obs, noise = eager._observation(eager._remember(observation(eager.config))), uniform_noise((1, H, D))
+    first = OpenVINOCTVAM(model, "f32", tmp_path)
+    reference = sampled(model, obs, noise, first)
+    assert first.converted == 2 and len(list(tmp_path.rglob("*.xml"))) == 2  # the encoder and a velocity step
+
+    def no_tracing(*args, **kwargs):
+        raise AssertionError("a saved graph was traced again")
+
+    monkeypatch.setattr(ov, "convert_model", no_tracing)
+    second = OpenVINOCTVAM(model, "f32", tmp_path)  # a later process with the same weights
+    assert torch.equal(sampled(model, obs, noise, second), reference)
+    assert second.converted == 0
+
+
+def test_other_weights_are_converted_instead_of_served_a_saved_graph(tmp_path):
+    eager, _ = pair()
+    model = eager.model.eval()
+    obs, noise = eager._observation(eager._remember(observation(eager.config))), uniform_noise((1, H, D))
+    sampled(model, obs, noise, OpenVINOCTVAM(model, "f32", tmp_path))
+    with torch.no_grad():
+        model.head.bias.add_(0.5)  # fine-tuned weights, same architecture and config
+    retrained = OpenVINOCTVAM(model, "f32", tmp_path)
+    assert (sampled(model, obs, noise, retrained) - sampled(model, obs, noise)).abs().max() <= 1e-3
+    assert retrained.converted == 2
+
+
+def test_a_cache_that_cannot_be_written_only_costs_the_conversion(tmp_path, caplog):
+    eager, _ = pair()
+    model = eager.model.eval()
+    obs, noise = eager._observation(eager._remember(observation(eager.config))), uniform_noise((1, H, D))
+    (tmp_path / "home").write_text("a file where the cache folder would go")
+    backend = OpenVINOCTVAM(model, "f32", tmp_path / "home" / "ctvam_openvino")
+    assert (sampled(model, obs, noise, backend) - sampled(model, obs, noise)).abs().max() <= 1e-3
+    assert "cannot keep the OpenVINO graph" in caplog.text
+
+
+def test_a_checkpoint_loaded_again_uses_its_saved_graphs(tmp_path):
+    eager, _ = pair(num_inference_steps=3)  # a config of its own: no other test converted it
+    eager.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.inference_backend = "openvino"
+    first = CTVAMPolicy.from_pretrained(tmp_path, config=config)
+    again = CTVAMPolicy.from_pretrained(tmp_path, config=config)
+    assert first._openvino.converted == 2 and again._openvino.converted == 0
+    assert again._openvino._graph_dir.parent == graph_cache_root()
+    obs, noise = observation(eager.config), uniform_noise((1, H, D))
+    assert torch.equal(chunk(first, obs, noise), chunk(again, obs, noise))
 
 
 @pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bf16 units (OpenVINO reports no BF16 capability)")
