@@ -166,7 +166,7 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10, budget_s: 
 
 def bf16_emulated(peak32: float, peak16: float) -> str | None:
     """Why bf16 rows are not run, if this CPU's bf16 matmuls are emulated (a tenth of fp32's rate or less:
-    a bf16 row of the paper preset would take tens of minutes); None where bf16 runs natively or nearly."""
+    a bf16 row of the paper preset would take ten minutes or more); None where bf16 runs natively or nearly."""
     if peak16 > peak32 / 10:
         return None
     return f"bf16 matmuls run at {peak16:.1f} GFLOP/s on this CPU against fp32's {peak32:.0f} (no bf16 units)"
