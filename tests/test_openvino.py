@@ -120,6 +120,17 @@ def test_saved_graphs_are_compiled_again_instead_of_traced(tmp_path, monkeypatch
     assert second.converted == 0
 
 
+def test_a_deep_decoder_has_saved_graphs_too(tmp_path):
+    """Six decoder layers (the paper preset's) give the velocity step 38 inputs: their shapes must not
+    make the file name too long for the file system."""
+    eager, _ = pair(backbone_num_layers=6, visual_layers=[1, 2, 3, 4, 5, 6])
+    model = eager.model.eval()
+    obs, noise = eager._observation(eager._remember(observation(eager.config))), uniform_noise((1, H, D))
+    backend = OpenVINOCTVAM(model, "f32", tmp_path)
+    assert (sampled(model, obs, noise, backend) - sampled(model, obs, noise)).abs().max() <= 1e-3
+    assert len(list(tmp_path.rglob("*.xml"))) == 2
+
+
 def test_other_weights_are_converted_instead_of_served_a_saved_graph(tmp_path):
     eager, _ = pair()
     model = eager.model.eval()
