@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from unittest import mock
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -237,19 +238,12 @@ def run_row(name: str, image: int, repeats: int, spawn) -> dict:
 
 def cached_latency_row(name: str, image: int, repeats: int, spawn) -> dict:
     """An OpenVINO row twice, in fresh processes sharing an empty LeRobot home (its graph cache)."""
-    home = os.environ.get("HF_LEROBOT_HOME")
-    with tempfile.TemporaryDirectory() as tmp:
-        os.environ["HF_LEROBOT_HOME"] = tmp  # read by LeRobot when the spawned process imports it
-        try:
-            cold = run_row(name, image, repeats, spawn)
-            if "error" in cold:
-                return cold
-            row = run_row(name, image, repeats, spawn)
-        finally:
-            if home is None:
-                del os.environ["HF_LEROBOT_HOME"]
-            else:
-                os.environ["HF_LEROBOT_HOME"] = home
+    # LeRobot reads HF_LEROBOT_HOME when the spawned process imports it; patch.dict restores it after.
+    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, {"HF_LEROBOT_HOME": tmp}):
+        cold = run_row(name, image, repeats, spawn)
+        if "error" in cold:
+            return cold
+        row = run_row(name, image, repeats, spawn)
     row["startup"] = f"{cold['startup_s']:.1f} / {row['startup_s']:.1f}"
     row["rss"] = f"{cold['rss_mib']:.0f} / {row['rss_mib']:.0f}"
     return row
