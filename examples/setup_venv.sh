@@ -17,5 +17,5 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$(find_python312)" -m venv "$VENV"
 fi
 # (grep only drops the mirror's noise; with pipefail a failing pip still fails the script)
-"$VENV/bin/pip" install --quiet --disable-pip-version-check -e ".[test,bench,openvino]" 2>&1 | { grep -v "^WARNING: Location" || true; }
+"$VENV/bin/pip" install --quiet --disable-pip-version-check -e ".[test,fetch,bench,openvino]" 2>&1 | { grep -v "^WARNING: Location" || true; }
 "$VENV/bin/python" -c "import lerobot_ctvam; print('CT-VAM venv ready:', __import__('sys').prefix)" 2>/dev/null

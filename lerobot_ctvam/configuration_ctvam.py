@@ -16,7 +16,7 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_ctvam.inpainting import INPAINTING_MODES, Inpainting
+from lerobot_ctvam.sampling.inpainting import INPAINTING_MODES, Inpainting
 
 logger = logging.getLogger(__name__)
 
@@ -147,7 +147,7 @@ class CTVAMConfig(PreTrainedConfig):
         inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
             leftover actions to the new chunk (LeRobot's RTC engine, the policy server, ctvam-eval-async):
             "fci" (kept on the flow path, exact at tau = 1), "hard" (clamped), "rtc" (LeRobot's RTC
-            guidance, `rtc_config`'s schedule and weight) or "none"; see `lerobot_ctvam/inpainting.py`.
+            guidance, `rtc_config`'s schedule and weight) or "none"; see `lerobot_ctvam/sampling/inpainting.py`.
         rtc_config: LeRobot's RTC settings (prefix schedule, max guidance weight, execution horizon);
             lerobot-rollout --inference.type=rtc sets it. None: LeRobot's defaults where "rtc" needs them.
     """

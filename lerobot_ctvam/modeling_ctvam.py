@@ -16,13 +16,13 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors import SafetensorError, safe_open
 from torch import Tensor
 
-from lerobot_ctvam.augment import random_shift
+from lerobot_ctvam.nn.augment import random_shift
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest_of, fingerprint_of
-from lerobot_ctvam.flow import uniform_noise
-from lerobot_ctvam.inpainting import Inpainting, Join, join_for
-from lerobot_ctvam.model import CTVAM, Observation
-from lerobot_ctvam.openvino_backend import PRECISIONS, OpenVINOCTVAM, graph_cache_root
+from lerobot_ctvam.sampling.flow import uniform_noise
+from lerobot_ctvam.sampling.inpainting import Inpainting, Join, join_for
+from lerobot_ctvam.nn.model import CTVAM, Observation
+from lerobot_ctvam.runtime.openvino_backend import PRECISIONS, OpenVINOCTVAM, graph_cache_root
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
 
 # Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3

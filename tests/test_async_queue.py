@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from conftest import tiny_batch, tiny_config
-from lerobot_ctvam.async_queue import AsyncChunkQueue, ControlClock
-from lerobot_ctvam.flow import Overlap, euler_sample, uniform_noise
+from lerobot_ctvam.runtime.async_queue import AsyncChunkQueue, ControlClock
+from lerobot_ctvam.sampling.flow import Overlap, euler_sample, uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 H = 8
@@ -140,13 +140,13 @@ def test_postprocessor_applies_on_the_way_out(observation):
             assert torch.equal(action, 10 * step.action + 1)
 
 
-@pytest.mark.timeout(120)
 def latency_beyond_window(queue: AsyncChunkQueue, window_s: float) -> float:
     """What eq. app_stall_async says async FCI exposes after the cold start: each later call's measured
     latency beyond the K dt window that the executing chunk's overlap covers."""
     return sum(max(0.0, c.latency_s - window_s) for c in queue.chunks[1:])
 
 
+@pytest.mark.timeout(120)
 def test_stall_accounting_with_a_known_delay(observation):
     """A policy slowed by D per chunk, dt = 50 ms, K = 4 (window 200 ms). Generous margins: shared CPUs."""
     dt, k, steps = 0.05, 4, 24

@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from conftest import tiny_batch, tiny_config
-from lerobot_ctvam.augment import random_shift
+from lerobot_ctvam.nn.augment import random_shift
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 

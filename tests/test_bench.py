@@ -11,13 +11,14 @@ import draccus
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
 
-from lerobot_ctvam import bench, learning_curve
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_ENV_STATE
 
-from lerobot_ctvam.bench_budget import ABLATIONS, POLICIES, Budget, step_seconds, table, training_dataset
-from lerobot_ctvam.record import RecordConfig, record
-from lerobot_ctvam.bench_plots import plot_latency, plot_success
+from lerobot_ctvam.bench import learning_curve, publish
+from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, Budget, step_seconds, table, training_dataset
+from lerobot_ctvam.bench.latency import bf16_emulated
+from lerobot_ctvam.bench.plots import plot_latency, plot_success
+from lerobot_ctvam.envs.record import RecordConfig, record
 
 
 @pytest.mark.parametrize("entry", [*POLICIES.values(), *ABLATIONS.values()], ids=lambda e: e.label)
@@ -55,9 +56,9 @@ def test_table_reports_per_task_and_mean_success(tmp_path):
 
 
 def test_bf16_rows_are_left_out_only_where_bf16_matmuls_are_emulated():
-    assert "1.3 GFLOP/s" in bench.bf16_emulated(177.0, 1.3)  # AVX2 only: a bf16 chunk would take minutes
-    assert bench.bf16_emulated(129.0, 35.0) is None  # AVX-512 without BF16: slower than fp32, still measured
-    assert bench.bf16_emulated(334.0, 1394.0) is None  # AMX
+    assert "1.3 GFLOP/s" in bf16_emulated(177.0, 1.3)  # AVX2 only: a bf16 chunk would take minutes
+    assert bf16_emulated(129.0, 35.0) is None  # AVX-512 without BF16: slower than fp32, still measured
+    assert bf16_emulated(334.0, 1394.0) is None  # AMX
 
 
 def test_step_seconds_reads_the_last_logged_interval():
@@ -87,11 +88,11 @@ def test_policies_without_the_position_target_train_on_a_copy_without_positions(
 def test_write_section_replaces_only_its_own_markers(tmp_path):
     doc = tmp_path / "benchmarks.md"
     doc.write_text("# B\n\n<!-- bench:a -->\nold a\n<!-- /bench:a -->\n\ntext\n\n<!-- bench:b -->\nold b\n<!-- /bench:b -->\n")
-    bench.write_section(doc, "a", bench.section("a", "ctvam-bench a", "| new |"))
+    publish.write_section(doc, "a", publish.section("a", "ctvam-bench a", "| new |"))
     text = doc.read_text()
     assert "old a" not in text and "| new |" in text and "ctvam-bench a" in text
     assert "old b" in text and "text" in text
-    bench.write_section(doc, "c", bench.section("c", "ctvam-bench c", "| c |"))  # absent markers: appended
+    publish.write_section(doc, "c", publish.section("c", "ctvam-bench c", "| c |"))  # absent markers: appended
     assert doc.read_text().rstrip().endswith("<!-- /bench:c -->")
 
 
@@ -99,12 +100,12 @@ def test_tables_go_to_the_output_dir_and_docs_only_when_asked(tmp_path):
     out = tmp_path / "outputs" / "latency"
     plot_latency([("a", 10.0, 12.0)], out / "img" / "latency.png", "t")
     table = "| a | 10 |\n\n![latency](img/latency.png)"
-    assert bench.publish("latency", "ctvam-bench latency", table, out, docs=None) == [out / "table.md"]
+    assert publish.publish("latency", "ctvam-bench latency", table, out, docs=None) == [out / "table.md"]
     assert "| a | 10 |" in (out / "table.md").read_text() and (out / "img" / "latency.png").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["outputs"]  # nothing else written
     doc = tmp_path / "docs" / "benchmarks.md"
     doc.parent.mkdir()
-    bench.publish("latency", "ctvam-bench latency --docs=docs/benchmarks.md", table, out, docs=doc)
+    publish.publish("latency", "ctvam-bench latency --docs=docs/benchmarks.md", table, out, docs=doc)
     assert "<!-- bench:latency -->" in doc.read_text() and (doc.parent / "img" / "latency.png").is_file()
 
 

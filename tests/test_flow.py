@@ -2,7 +2,7 @@
 
 import torch
 
-from lerobot_ctvam.flow import (
+from lerobot_ctvam.sampling.flow import (
     Overlap,
     euler_sample,
     interpolate,
@@ -28,6 +28,7 @@ def test_interpolation_endpoints_and_velocity_target():
 
 
 def test_flow_time_is_beta_2_2_then_clipped():
+    torch.manual_seed(0)  # the bound below holds for most draws, not all: one fixed draw
     tau = sample_flow_time(20000, 0.0, 1.0).sort().values
     cdf = 3 * tau**2 - 2 * tau**3  # Beta(2, 2)
     empirical = torch.arange(1, len(tau) + 1) / len(tau)

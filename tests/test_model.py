@@ -8,10 +8,10 @@ from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from conftest import tiny_batch, tiny_config
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
-from lerobot_ctvam.flow import euler_sample
-from lerobot_ctvam.fusion import WristQueryFusion
+from lerobot_ctvam.sampling.flow import euler_sample
+from lerobot_ctvam.nn.fusion import WristQueryFusion
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.param_count import count_parameters, libero_shaped_config
+from lerobot_ctvam.cli.params import count_parameters, libero_shaped_config
 
 
 def test_action_queries_start_as_projected_registers():

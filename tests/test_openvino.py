@@ -1,14 +1,15 @@
 """inference_backend='openvino': parity with eager torch on the same weights and noise."""
 
-import openvino as ov
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 
+ov = pytest.importorskip("openvino", reason="the [openvino] extra: pip install 'lerobot_policy_ctvam[openvino]'")
+
 from conftest import PRIMARY, tiny_batch, tiny_config
-from lerobot_ctvam.flow import uniform_noise
+from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.openvino_backend import OpenVINOCTVAM, graph_cache_root
+from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, graph_cache_root
 
 H, D = 8, 4  # the tiny config's chunk and action dims
 HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")

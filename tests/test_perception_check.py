@@ -13,8 +13,8 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.envs.fetch_spec import ACTION_NAMES, STATE_NAMES, TASK_DESCRIPTIONS
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.perception_check import perception_errors, table
-from lerobot_ctvam.record import RecordConfig, record
+from lerobot_ctvam.bench.perception import perception_errors, table
+from lerobot_ctvam.envs.record import RecordConfig, record
 
 SIZE = 32
 TASKS = ("reach", "push")

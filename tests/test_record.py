@@ -14,7 +14,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_ctvam.envs.fetch import TASKS, FetchEnv
-from lerobot_ctvam.record import RecordConfig, observation_to_frame, record
+from lerobot_ctvam.envs.record import RecordConfig, observation_to_frame, record
 
 SIZE = 32
 EXTERNAL, GRIPPER = "observation.images.external", "observation.images.gripper"

@@ -10,7 +10,7 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from conftest import STATE_DIM, tiny_batch, tiny_config
-from lerobot_ctvam.flow import uniform_noise
+from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 H, D = 8, 4  # the tiny config's chunk and action dims

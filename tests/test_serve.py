@@ -8,7 +8,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -69,9 +69,16 @@ def checkpoint(tmp_path_factory):
     return write_fetch_checkpoint(tmp_path_factory.mktemp("serve") / "ckpt", task="push")
 
 
+@dataclass
+class Server:
+    endpoint: str
+    process: subprocess.Popen
+    log: Path
+
+
 @pytest.fixture(scope="module")
 def server(checkpoint, tmp_path_factory):
-    """`lerobot-policy-server` serving the checkpoint with docs/deploy.md's flags; yields its endpoint."""
+    """`lerobot-policy-server` serving the checkpoint with docs/deploy.md's flags (stopped by the module's last test)."""
     port = free_port()
     args = [
         f"--deployment={DEPLOYMENT}", f"--model.repo_or_path={checkpoint}", "--model.device=cpu",
@@ -91,12 +98,10 @@ def server(checkpoint, tmp_path_factory):
         while "Policy server ready" not in log.read_text():
             assert process.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(0.2)
-        yield f"tcp/127.0.0.1:{port}"
+        yield Server(f"tcp/127.0.0.1:{port}", process, log)
     finally:
-        process.send_signal(signal.SIGINT)  # how an operator stops it
-        process.wait(timeout=30)
-    assert process.returncode == 0, log.read_text()[-3000:]
-    assert "Policy worker failure" not in log.read_text(), log.read_text()[-3000:]
+        if process.poll() is None:
+            process.kill()
 
 
 def client_config(endpoint: str, **overrides) -> RemoteInferenceConfig:
@@ -125,7 +130,7 @@ def request(leftover: torch.Tensor | None, delay: int, sequence: int) -> ChunkRe
 
 @pytest.mark.timeout(180)
 def test_fci_joins_the_chunk_the_server_sends_to_the_client_s_leftover(server):
-    client = RemoteClient.connect(client_config(server))
+    client = RemoteClient.connect(client_config(server.endpoint))
     try:
         admit(client, fetch_features())
         first = client.infer(request(None, delay=0, sequence=1))
@@ -154,13 +159,13 @@ def test_bad_deployments_and_requests_get_clear_errors_and_the_server_keeps_serv
         (fetch_features(image=48), SEMANTICS, "'observation.images.external' field 'shape'"),
         (fetch_features(), "so101-position-v1", "Semantic convention differs"),
     ]:
-        client = RemoteClient.connect(client_config(server))
+        client = RemoteClient.connect(client_config(server.endpoint))
         try:
             with pytest.raises(ProtocolError, match=expected):
                 admit(client, features, semantics)
         finally:
             client.close()
-    client = RemoteClient.connect(client_config(server))  # the same server still serves a correct client
+    client = RemoteClient.connect(client_config(server.endpoint))  # the same server still serves a correct client
     try:
         admit(client, fetch_features())
         assert client.infer(request(None, delay=0, sequence=1)).canonical_actions.shape == (8, 4)
@@ -176,7 +181,7 @@ def test_lerobot_rollout_drives_the_simulated_robot_through_the_server(server, t
             str(BIN / "lerobot-rollout"), "--robot.type=fetch_sim", f"--robot.image_size={IMAGE}",
             "--robot.episode_length=10", f"--robot.results_path={results}",
             f"--robot.calibration_dir={tmp_path / 'calibration'}", "--inference.type=remote",
-            f"--inference.endpoint={server}", f"--inference.deployment={DEPLOYMENT}",
+            f"--inference.endpoint={server.endpoint}", f"--inference.deployment={DEPLOYMENT}",
             f"--inference.semantics={SEMANTICS}", "--inference.mode=rtc_guided", "--inference.refill_seconds=0.2",
             f"--task={TASK}", f"--fps={FPS}", "--duration=4", "--return_to_initial_position=false",
             "--play_sounds=false",
@@ -187,3 +192,12 @@ def test_lerobot_rollout_drives_the_simulated_robot_through_the_server(server, t
     assert "Remote rollout admitted" in run.stderr and "Rollout finished" in run.stderr, run.stderr[-3000:]
     summary = json.loads(results.read_text())["summary"]  # written by the robot's disconnect
     assert summary["episodes"] >= 1 and summary["steps"] > summary["held_steps"]  # the served commands moved it
+
+
+def test_the_server_stops_cleanly_on_ctrl_c(server):
+    """Last in the module: the server the tests above used exits 0 on SIGINT, with no worker failure logged."""
+    server.process.send_signal(signal.SIGINT)  # how an operator stops it
+    server.process.wait(timeout=30)
+    log = server.log.read_text()
+    assert server.process.returncode == 0, log[-3000:]
+    assert "Policy worker failure" not in log, log[-3000:]

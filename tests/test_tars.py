@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_ctvam.tars import STREAMS, TARSAttention
+from lerobot_ctvam.nn.tars import STREAMS, TARSAttention
 
 DIM, HEADS, H = 32, 4, 8
 

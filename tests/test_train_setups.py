@@ -11,7 +11,7 @@ from lerobot.utils.constants import OBS_STATE
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from conftest import PRIMARY, WRIST, write_dataset
-from lerobot_ctvam.backbone import NO_ROPE_AUGMENTATION, architecture_of, dinov3_config_from
+from lerobot_ctvam.nn.backbone import NO_ROPE_AUGMENTATION, architecture_of, dinov3_config_from
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY, CTVAMConfig
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from test_train_cli import TINY_FLAGS, run

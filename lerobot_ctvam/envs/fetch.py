@@ -27,11 +27,14 @@ from lerobot_ctvam.envs.fetch_spec import (  # noqa: F401  (re-exported for the 
     check_image_size,
     parse_tasks,
 )
+from lerobot_ctvam.extras import require_extra
 
 # The cameras render offscreen; on a headless Linux box only EGL can do that (GLFW needs a display).
 # This must run before mujoco is first imported; an explicit MUJOCO_GL always wins.
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+require_extra("fetch", "mujoco", "gymnasium_robotics")
 
 # gymnasium_robotics prints, at import, a notice about its Adroit hands' rewards (not used here) to every
 # process's stderr; its notice table lives in farama_notifications, so it is taken out of there first.

@@ -25,8 +25,8 @@ from lerobot.utils import constants
 from torch import Tensor, nn
 from transformers.utils import logging as hf_logging
 
-from lerobot_ctvam.model import CTVAM, Observation
-from lerobot_ctvam.tars import KV, MEMORY_STREAMS
+from lerobot_ctvam.nn.model import CTVAM, Observation
+from lerobot_ctvam.nn.tars import KV, MEMORY_STREAMS
 
 logger = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ def _openvino():
 
 
 # The modules whose code defines the converted graphs: a change to any of them makes new graphs.
-GRAPH_MODULES = ("model", "tars", "fusion", "backbone", "flow", "openvino_backend")
+GRAPH_MODULES = ("nn.model", "nn.tars", "nn.fusion", "nn.backbone", "sampling.flow", "runtime.openvino_backend")
 
 
 def graph_cache_root() -> Path:

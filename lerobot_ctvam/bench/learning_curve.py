@@ -14,8 +14,8 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from lerobot_ctvam.bench_budget import _run
-from lerobot_ctvam.bench_plots import plot_curve
+from lerobot_ctvam.bench.budget import run_logged
+from lerobot_ctvam.bench.plots import plot_curve
 from lerobot_ctvam.stats import format_success
 
 LOG_TIME = re.compile(r"(\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2})")
@@ -48,7 +48,7 @@ def evaluate_curve(args) -> str:
         eval_dir = out / f"step_{step:06d}"
         info_file = eval_dir / "eval_async_info.json"
         if not info_file.exists():  # resumable: a finished checkpoint is not evaluated again
-            _run(
+            run_logged(
                 [
                     str(bin_dir / "ctvam-eval-async"), f"--policy.path={model}", "--env.type=fetch",
                     f"--env.task={args.tasks}", f"--eval.n_episodes={args.n_episodes}", "--eval.batch_size=1",

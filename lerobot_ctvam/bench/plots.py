@@ -2,10 +2,13 @@
 
 from pathlib import Path
 
-import matplotlib
+from lerobot_ctvam.extras import require_extra
+
+require_extra("bench", "matplotlib")
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt
+import matplotlib.pyplot as plt  # noqa: E402
 
 from lerobot_ctvam.stats import percent_interval, wilson_interval
 

@@ -1,31 +1,10 @@
-"""`ctvam-bench`: inference latency, FLOPs and training throughput of CT-VAM against LeRobot's policies.
+"""`ctvam-bench latency` and `ctvam-bench train-throughput`: per-chunk latency, FLOPs against the matmul
+peak, and training samples/s of CT-VAM beside LeRobot's policies on the same LIBERO-shaped inputs (two RGB
+cameras, 8-D state, 7-D action) with random initial weights."""
 
-    ctvam-bench latency            # per-chunk latency (median, p95), FLOPs, GFLOP/s vs the matmul peak
-    ctvam-bench train-throughput   # samples/s of forward + backward + AdamW step
-    ctvam-bench success --dataset.root=DIR    # Fetch success at an equal budget: CT-VAM, diffusion, ACT
-    ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
-    ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
-    ctvam-bench rollout --policy.path=DIR   # lerobot-rollout on the simulated robot: sync vs RTC engine modes
-    ctvam-bench perception --policy.path=DIR --dataset.root=DIR  # the perception head's error per target dimension
-
-Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
-7-D action); success and ablations train on a recorded Fetch dataset (see bench_budget.py). All use
-random initial weights (no pretrained weight can be downloaded here). Each table is printed and
-written, with the command and the machine it ran on, to OUTPUT_DIR/<bench>/table.md (plots in its
-img/); ``--docs=docs/benchmarks.md`` also replaces the bench's section there (between markers) and
-copies the plots next to it.
-"""
-
-import argparse
 import multiprocessing
 import os
-import platform
-import re
-import resource
-import shlex
-import shutil
 import statistics
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -45,11 +24,10 @@ from lerobot.utils.constants import (
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from lerobot_ctvam import bench_budget, bench_rollout, learning_curve, perception_check
-from lerobot_ctvam.bench_plots import plot_latency, plot_success
+from lerobot_ctvam.bench.plots import plot_latency
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
-from lerobot_ctvam.flow import euler_sample, uniform_noise
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
+from lerobot_ctvam.sampling.flow import euler_sample, uniform_noise
 
 STATE_DIM, ACTION_DIM, N_TASKS = 8, 7, 10
 
@@ -345,143 +323,3 @@ def bench_train_throughput(batch_size: int, repeats: int) -> str:
                 f"| {name} | 2 x {image} px | {sum(p.numel() for p in params) / 1e6:.1f}M | {med:.2f} | {batch_size / med:.1f} |"
             )
     return "\n".join(lines)
-
-
-def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
-
-
-def section(name: str, command: str, table: str) -> str:
-    return f"<!-- bench:{name} -->\n```bash\n{command}\n```\n\nMachine: {machine()}.\n\n{table}\n<!-- /bench:{name} -->"
-
-
-def write_section(doc: Path, name: str, block: str) -> None:
-    """Replace the section between `<!-- bench:name -->` markers in ``doc`` (appended if absent)."""
-    text = doc.read_text() if doc.exists() else "# Benchmarks\n"
-    pattern = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->", re.DOTALL)
-    text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
-    doc.write_text(text)
-
-
-def publish(bench: str, command: str, table: str, out: Path, docs: Path | None) -> list[Path]:
-    """Write the table to out/table.md (its plots are in out/img); with ``docs``, also that doc's
-    section and the plots into the doc's img/. Returns the files written."""
-    block = section(bench, command, table)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(block + "\n")
-    written = [out / "table.md"]
-    if docs is not None:
-        write_section(docs, bench, block)
-        written.append(docs)
-        for plot in sorted((out / "img").glob("*.png")):
-            (docs.parent / "img").mkdir(parents=True, exist_ok=True)
-            written.append(Path(shutil.copy(plot, docs.parent / "img" / plot.name)))
-    return written
-
-
-def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str, name: str, out: Path) -> str:
-    """Train and evaluate every entry (runs under ``out``); the table, with the plot ``out/img/<name>.png``."""
-    budget = bench_budget.Budget(
-        dataset_repo_id=args.dataset_repo_id, dataset_root=Path(args.dataset_root).resolve(), steps=args.steps,
-        batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seed=args.seed,
-        eval_seed=args.eval_seed, minutes=args.minutes,
-    )
-    chosen = {name: entries[name] for name in args.only} if args.only else entries
-    bin_dir = Path(sys.executable).parent  # lerobot-train and lerobot-eval of this environment
-    probes = tqdm(chosen.items(), desc=f"{args.bench}: timing probes", unit="run", disable=args.minutes is None)
-    steps = {name: bench_budget.plan_steps(name, entry, budget, out, bin_dir) for name, entry in probes}
-    rows = [
-        bench_budget.train_and_eval(name, entry, budget, steps[name], out, bin_dir)
-        for name, entry in tqdm(chosen.items(), desc=args.bench, unit="run")
-    ]
-    plot = out / "img" / f"{name}.png"
-    plot_success(rows, args.tasks.split(","), args.n_episodes, plot, title)
-    return bench_budget.table(rows, budget) + f"\n\n![{title}](img/{plot.name})"
-
-
-def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
-    p = sub.add_parser(name, help=help)
-    p.add_argument("--dataset.repo_id", dest="dataset_repo_id", default="local/fetch_mt")
-    p.add_argument("--dataset.root", dest="dataset_root", required=True, help="a dataset written by ctvam-record")
-    p.add_argument("--tasks", default="reach,push,pick_and_place", help="Fetch tasks to evaluate")
-    length = p.add_mutually_exclusive_group()
-    length.add_argument("--steps", type=int, default=1000, help="the same training steps for every entry")
-    length.add_argument("--minutes", type=float, help="the same wall-clock training minutes for every entry instead")
-    p.add_argument("--batch_size", type=int, default=16)
-    p.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
-    p.add_argument("--seed", type=int, default=1000, help="training seed")
-    p.add_argument("--eval_seed", type=int, default=100000, help="first evaluation seed (beyond the recorded ones)")
-    p.add_argument("--output_dir", default="outputs/bench", help=f"runs go to OUTPUT_DIR/{name}/<entry>")
-    p.add_argument("--only", nargs="*", choices=sorted(entries), help="run a subset of the entries")
-
-
-def add_docs_arg(p) -> None:
-    p.add_argument("--docs", type=Path, help="also replace this bench's section in this markdown file (e.g. docs/benchmarks.md)")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="bench", required=True)
-    lat = sub.add_parser("latency", help="per-chunk inference latency and FLOPs")
-    lat.add_argument("--repeats", type=int, default=20)
-    thr = sub.add_parser("train-throughput", help="training samples/s")
-    thr.add_argument("--batch_size", type=int, default=8)
-    thr.add_argument("--repeats", type=int, default=5)
-    for p in (lat, thr):
-        p.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/<bench>/table.md")
-    add_budget_args(sub, "success", bench_budget.POLICIES, "Fetch success of CT-VAM, diffusion, ACT at one budget")
-    add_budget_args(sub, "ablations", bench_budget.ABLATIONS, "CT-VAM ablations at one budget")
-    curve = sub.add_parser("curve", help="async FCI success of every checkpoint of a run against training minutes")
-    curve.add_argument("--train_dir", required=True, help="lerobot-train's --output_dir (holds checkpoints/)")
-    curve.add_argument("--train_log", required=True, help="lerobot-train's log (its first line starts the clock)")
-    curve.add_argument("--tasks", default="reach,push,pick_and_place")
-    curve.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
-    curve.add_argument("--seed", type=int, default=1000, help="first evaluation seed")
-    curve.add_argument("--control_period_s", type=float, default=0.04)
-    curve.add_argument("--overlap", type=int, default=4)
-    curve.add_argument("--title", default="CT-VAM small on Fetch: async FCI success against training time")
-    curve.add_argument("--output_dir", default="outputs/curve")
-    perception = sub.add_parser("perception", help="the perception head's error on a dataset's frames, per task and target dimension")
-    perception.add_argument("--policy.path", dest="policy_path", required=True, help="a checkpoint trained with --policy.aux_target_key")
-    perception.add_argument("--dataset.repo_id", dest="dataset_repo_id", default="local/fetch_mt")
-    perception.add_argument("--dataset.root", dest="dataset_root", required=True, help="e.g. held-out episodes from ctvam-record --positions=true")
-    perception.add_argument("--batch_size", type=int, default=32)
-    perception.add_argument("--unit", default="cm", help="the unit the table prints in")
-    perception.add_argument("--unit_scale", type=float, default=100.0, help="dataset units to --unit (ctvam-record stores metres)")
-    perception.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/perception/table.md")
-    bench_rollout.add_rollout_args(sub)
-    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["rollout"], perception):
-        add_docs_arg(p)
-    return parser
-
-
-def main() -> None:
-    args = build_parser().parse_args()
-    if args.bench == "curve":
-        print(learning_curve.evaluate_curve(args))
-        print(f"\nplot: {Path(args.output_dir) / 'learning_curve.png'}")
-        return
-    # An equal-minutes run is its own benchmark beside the equal-steps one: its own runs, docs section and plot.
-    name = args.bench + ("_minutes" if getattr(args, "minutes", None) is not None else "")
-    out = Path(args.output_dir) / name
-    if args.bench == "latency":
-        table = bench_latency(args.repeats, out / "img")
-    elif args.bench == "train-throughput":
-        table = bench_train_throughput(args.batch_size, args.repeats)
-    elif args.bench == "rollout":
-        table = bench_rollout.bench_rollout(args)
-    elif args.bench == "perception":
-        errors = perception_check.perception_errors(args.policy_path, args.dataset_repo_id, args.dataset_root, args.batch_size)
-        table = perception_check.table(errors, args.unit_scale, args.unit)
-    elif args.bench == "success":
-        budget = "an equal wall-clock training budget" if name.endswith("_minutes") else "an equal training budget"
-        table = bench_equal_budget(args, bench_budget.POLICIES, f"Fetch success at {budget}", name, out)
-    else:
-        table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", name, out)
-    print(table)
-    written = publish(name, "ctvam-bench " + shlex.join(sys.argv[1:]), table, out, args.docs)
-    print("\nwritten: " + ", ".join(map(str, written)))
-
-
-if __name__ == "__main__":
-    main()

@@ -87,7 +87,7 @@ class Budget:
 PROBE_STEPS, PROBE_LOG_FREQ = 40, 20
 
 
-def _run(cmd: list[str], log: Path) -> None:
+def run_logged(cmd: list[str], log: Path) -> None:
     with log.open("w") as f:
         result = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False)
     if result.returncode:
@@ -127,7 +127,7 @@ def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path
         run_dir.mkdir(parents=True, exist_ok=True)
         probe = run_dir / "probe"
         dataset_root = training_dataset(entry, budget, out, bin_dir)
-        _run(_train_cmd(entry, budget, dataset_root, PROBE_STEPS, probe, bin_dir, PROBE_LOG_FREQ, save=False), run_dir / "probe.log")
+        run_logged(_train_cmd(entry, budget, dataset_root, PROBE_STEPS, probe, bin_dir, PROBE_LOG_FREQ, save=False), run_dir / "probe.log")
         shutil.rmtree(probe, ignore_errors=True)  # lerobot-train writes nothing there without checkpoints
         steps_file.write_text(f"{max(1, int(budget.minutes * 60 / step_seconds((run_dir / 'probe.log').read_text())))}\n")
     return int(steps_file.read_text())
@@ -144,7 +144,7 @@ def training_dataset(entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> 
     if not (copy / "meta" / "info.json").exists():
         shutil.rmtree(copy, ignore_errors=True)
         out.mkdir(parents=True, exist_ok=True)
-        _run(
+        run_logged(
             [
                 str(bin_dir / "lerobot-edit-dataset"), f"--repo_id={budget.dataset_repo_id}",
                 f"--root={budget.dataset_root}", f"--new_repo_id={budget.dataset_repo_id}", f"--new_root={copy}",
@@ -166,9 +166,9 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Pat
         run_dir.mkdir(parents=True, exist_ok=True)
         dataset_root = training_dataset(entry, budget, out, bin_dir)
         start = time.perf_counter()
-        _run(_train_cmd(entry, budget, dataset_root, steps, run_dir / "train", bin_dir), run_dir / "train.log")
+        run_logged(_train_cmd(entry, budget, dataset_root, steps, run_dir / "train", bin_dir), run_dir / "train.log")
         timing.write_text(f"{time.perf_counter() - start:.0f}\n")
-        _run(
+        run_logged(
             [
                 str(bin_dir / "lerobot-eval"), f"--policy.path={run_dir / 'train/checkpoints/last/pretrained_model'}",
                 "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",

@@ -3,11 +3,15 @@
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+
+from lerobot_ctvam.extras import require_extra
+
+require_extra("fetch", "matplotlib")  # ctvam-eval-async draws these: the sims' extra brings matplotlib too
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")  # headless: files only
-import matplotlib.pyplot as plt
-import numpy as np
+import matplotlib.pyplot as plt  # noqa: E402
 
 
 @dataclass

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from lerobot_ctvam.bench_budget import _run
+from lerobot_ctvam.bench.budget import run_logged
 from lerobot_ctvam.stats import format_success
 
 # (row name, --inference.type, --policy.inpainting)
@@ -32,7 +32,7 @@ def run_rollout(args, euler_steps: int, mode: str, out: Path) -> dict:
     name = f"{args.robot_task}_euler{euler_steps}_{inference}_{inpainting}"
     results = out / f"{name}.json"
     if not results.exists():  # resumable
-        _run(
+        run_logged(
             [
                 str(Path(sys.executable).with_name("lerobot-rollout")), "--robot.type=fetch_sim",
                 f"--robot.task={args.robot_task}", f"--robot.seed={args.seed}", f"--robot.fps={args.fps}",

@@ -9,9 +9,9 @@ from lerobot.policies.act.modeling_act import ACTSinusoidalPositionEmbedding2d
 from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax
 from torch import Tensor, nn
 
-from lerobot_ctvam.backbone import DINOv3Taps
+from lerobot_ctvam.nn.backbone import DINOv3Taps
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
-from lerobot_ctvam.flow import (
+from lerobot_ctvam.sampling.flow import (
     euler_sample,
     interpolate,
     masked_mse,
@@ -19,9 +19,9 @@ from lerobot_ctvam.flow import (
     uniform_noise,
     velocity_target,
 )
-from lerobot_ctvam.fusion import WristQueryFusion
-from lerobot_ctvam.inpainting import Join
-from lerobot_ctvam.tars import KV, TARSLayer
+from lerobot_ctvam.nn.fusion import WristQueryFusion
+from lerobot_ctvam.sampling.inpainting import Join
+from lerobot_ctvam.nn.tars import KV, TARSLayer
 
 
 @dataclass

@@ -24,7 +24,7 @@ import torch
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from torch import Tensor
 
-from lerobot_ctvam.flow import Overlap, VelocityFn
+from lerobot_ctvam.sampling.flow import Overlap, VelocityFn
 
 Inpainting = Literal["fci", "hard", "rtc", "none"]
 INPAINTING_MODES: tuple[Inpainting, ...] = ("fci", "hard", "rtc", "none")

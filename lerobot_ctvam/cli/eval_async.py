@@ -38,9 +38,9 @@ from lerobot.utils.random_utils import set_seed
 from lerobot.utils.utils import init_logging
 from tqdm import tqdm
 
-from lerobot_ctvam.async_queue import MODES, AsyncChunkQueue, ControlClock, chunk_length
-from lerobot_ctvam.fci_plots import ActionTrace, plot_action_traces
-from lerobot_ctvam.quiet import quiet_video_encoders
+from lerobot_ctvam.runtime.async_queue import MODES, AsyncChunkQueue, ControlClock, chunk_length
+from lerobot_ctvam.bench.action_traces import ActionTrace, plot_action_traces
+from lerobot_ctvam.envs.quiet import quiet_video_encoders
 from lerobot_ctvam.stats import wilson_interval
 
 PLOTTED_MODES = ("sync", "async", "fci")  # the action-trace figure: the two anchors and FCI

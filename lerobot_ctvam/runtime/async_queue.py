@@ -33,7 +33,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
-from lerobot_ctvam.flow import uniform_noise
+from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 Mode = Literal["sync", "async", "hard", "fci", "rtc"]
@@ -74,7 +74,7 @@ class AsyncChunkQueue:
         policy: a LeRobot chunking policy (`predict_action_chunk`). "hard" and "fci" need a CTVAMPolicy.
         mode: "sync", "async" (no inpainting), "hard" (overlap clamped to Y_ov at every Euler step),
             "fci" (overlap kept on the flow path (1 - tau) eps_ov + tau Y_ov, equal to Y_ov at tau = 1) or
-            "rtc" (LeRobot's RTC guidance toward Y_ov); see `lerobot_ctvam/inpainting.py`.
+            "rtc" (LeRobot's RTC guidance toward Y_ov); see `lerobot_ctvam/sampling/inpainting.py`.
         overlap: K_ov, the number of actions left when the next inference starts (async modes). With
             K_ov > H - K_ov a new plan is shorter than K_ov, and the next overlap is that whole plan.
         control_period_s: dt; used by the adaptive overlap (the caller's control clock paces the steps).

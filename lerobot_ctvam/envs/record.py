@@ -33,7 +33,7 @@ from tqdm import tqdm
 from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig
 from lerobot_ctvam.envs.fetch import FetchEnv, parse_tasks
 from lerobot_ctvam.envs.fetch_experts import make_expert, run_expert_episode
-from lerobot_ctvam.quiet import quiet_video_encoders
+from lerobot_ctvam.envs.quiet import quiet_video_encoders
 
 
 @dataclass

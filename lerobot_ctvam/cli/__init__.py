@@ -1,0 +1,1 @@
+"""Command lines: ``ctvam-eval-async`` and ``ctvam-params`` (``ctvam-record`` lives with the sims, ``ctvam-bench`` with the benchmarks)."""
