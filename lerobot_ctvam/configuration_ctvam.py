@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
@@ -96,6 +96,9 @@ class CTVAMConfig(PreTrainedConfig):
             With a single camera, that view is both the query and the memory of the fusion.
         tasks: task vocabulary for the one-hot task condition, in id order. Taken from the training
             dataset when empty; saved with the checkpoint.
+        ignored_features: features of the training data that the policy does not use (anything but its
+            cameras, `observation.state` and the aux target), left out of `input_features` so that a sim or
+            robot is never asked for them; kept for the checkpoint's fingerprint. Not set by hand.
         vision_backbone: hub id or local path of a transformers DINOv3 model to load weights from. None
             builds the DINOv3 architecture below with random weights.
         freeze_backbone: None freezes a pretrained backbone and trains a random one. True with a random
@@ -119,6 +122,9 @@ class CTVAMConfig(PreTrainedConfig):
             (e.g. observation.environment_state, the block and goal positions ctvam-record --positions=true
             stores). Its prediction, never the key itself, joins the dense stream, so the policy runs on
             pixels alone; a sim-only aid: such data does not exist on a real robot. None disables it.
+        aux_target_feature: the aux target's type and shape (its type picks its normalisation, its size the
+            perception head's), taken out of `input_features` when the policy is built: a training target,
+            never an input. Not set by hand.
         aux_loss_weight: weight of the auxiliary MSE (on the normalised target) in the training loss.
         attention: "tars" (per-stream K/V and softmax, gated sum), "shared_softmax" (per-stream K/V, one
             softmax over all streams, VLA-Adapter style) or "plain" (one K/V projection and one softmax
@@ -146,8 +152,20 @@ class CTVAMConfig(PreTrainedConfig):
             docs/benchmarks.md. Training always runs in torch.
         inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
             leftover actions to the new chunk (LeRobot's RTC engine, the policy server, ctvam-eval-async):
-            "fci" (kept on the flow path, exact at tau = 1), "hard" (clamped), "rtc" (LeRobot's RTC
-            guidance, `rtc_config`'s schedule and weight) or "none"; see `lerobot_ctvam/sampling/inpainting.py`.
+            "trained" (the executed prefix given clean to a model trained with rtc_training_max_delay > 0,
+            FCI beyond it), "fci" (kept on the flow path, exact at tau = 1), "hard" (clamped), "rtc"
+            (LeRobot's RTC guidance, `rtc_config`'s schedule and weight) or "none"; see
+            `lerobot_ctvam/sampling/inpainting.py`. None (the default): "trained" for a checkpoint trained
+            with prefix conditioning, else "fci". LeRobot's engines in RTC mode "trained"
+            (`--inference.rtc.mode=trained`, the policy server's `rtc_trained`) always use "trained".
+        rtc_training_max_delay: m > 0 trains with prefix conditioning (LeRobot's training-time RTC, as pi05
+            has it): the first d ~ U{0..m} actions of each target chunk enter clean at flow time 1 and are
+            left out of the loss, so the model learns to continue the actions that execute while it runs.
+            LeRobot then serves the checkpoint in RTC_TRAINED mode too. 0: off. At most chunk_size / 2
+            (LeRobot's admission bound for the execution horizon).
+        simulated_latency_s: every `predict_action_chunk` returns no sooner than this many seconds after it
+            was called (it sleeps the rest): runs a policy at a slower computer's latency, e.g. to try a
+            deployment at an inference delay of d actions (`ctvam-bench delays`). 0: off.
         rtc_config: LeRobot's RTC settings (prefix schedule, max guidance weight, execution horizon);
             lerobot-rollout --inference.type=rtc sets it. None: LeRobot's defaults where "rtc" needs them.
     """
@@ -161,6 +179,7 @@ class CTVAMConfig(PreTrainedConfig):
     primary_image_key: str | None = None
     wrist_image_key: str | None = None
     tasks: list[str] = field(default_factory=list)
+    ignored_features: dict[str, PolicyFeature] = field(default_factory=dict)
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -197,6 +216,7 @@ class CTVAMConfig(PreTrainedConfig):
     n_fusion_blocks: int | None = None
     num_keypoints: int = 0
     aux_target_key: str | None = None
+    aux_target_feature: PolicyFeature | None = None
     aux_loss_weight: float = 1.0
     attention: Literal["tars", "shared_softmax", "plain"] = "tars"
     num_action_queries: int = 32
@@ -212,7 +232,9 @@ class CTVAMConfig(PreTrainedConfig):
     do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
     inference_backend: InferenceBackend = "torch"
-    inpainting: Inpainting = "fci"
+    inpainting: Inpainting | None = None
+    rtc_training_max_delay: int = 0
+    simulated_latency_s: float = 0.0
     rtc_config: RTCConfig | None = None  # set by lerobot-rollout --inference.type=rtc (--inference.rtc.*)
 
     # Training preset
@@ -226,6 +248,9 @@ class CTVAMConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        # A loaded checkpoint's features (lerobot-eval checks them against the sim before it builds the
+        # policy); a new policy's come from the dataset later and are split in validate_features.
+        self.split_training_features()
         if self.preset not in PRESETS:
             raise ValueError(f"Unknown CT-VAM preset '{self.preset}'. Choose one of {sorted(PRESETS)}.")
         # A pretrained backbone keeps its own patch embedding; a preset's conv stem is for training from scratch.
@@ -270,8 +295,22 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(f"num_action_queries must be >= 1, got {self.num_action_queries}.")
         if not 0.0 <= self.tau_min < self.tau_max <= 1.0:
             raise ValueError(f"Need 0 <= tau_min < tau_max <= 1, got {self.tau_min}, {self.tau_max}.")
+        if not 0 <= self.rtc_training_max_delay <= self.chunk_size // 2:
+            raise ValueError(
+                f"rtc_training_max_delay must be in [0, chunk_size / 2] = [0, {self.chunk_size // 2}], got "
+                f"{self.rtc_training_max_delay} (LeRobot serves a trained prefix of m actions with an execution "
+                "horizon between m and chunk_size - m)."
+            )
+        if self.inpainting is None:
+            self.inpainting = "trained" if self.rtc_training_max_delay else "fci"
         if self.inpainting not in INPAINTING_MODES:
             raise ValueError(f"inpainting must be one of {list(INPAINTING_MODES)}, got {self.inpainting!r}.")
+        if self.inpainting == "trained" and not self.rtc_training_max_delay:
+            raise ValueError(
+                "inpainting='trained' needs prefix conditioning in training (--policy.rtc_training_max_delay > 0)."
+            )
+        if self.simulated_latency_s < 0:
+            raise ValueError(f"simulated_latency_s must be >= 0, got {self.simulated_latency_s}.")
         if self.inference_backend not in INFERENCE_BACKENDS:
             raise ValueError(
                 f"inference_backend must be one of {list(INFERENCE_BACKENDS)}, got {self.inference_backend!r}."
@@ -353,7 +392,29 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(f"primary_image_key and wrist_image_key are both '{primary}'.")
         return primary, wrist
 
+    def split_training_features(self) -> None:
+        """Leave out of `input_features` what the policy never takes as an input: the aux target becomes
+        `aux_target_feature` (a training target), anything else but the cameras and the state goes to
+        `ignored_features`. Checkpoints saved before this split (their input features list the recording's
+        observation.environment_state) load this way too; the fingerprint counts all three, so it is the same."""
+        moved = {
+            key: ft
+            for key, ft in (self.input_features or {}).items()
+            if ft.type is not FeatureType.VISUAL and key != OBS_STATE
+        }
+        if not moved:
+            return
+        self.input_features = {key: ft for key, ft in self.input_features.items() if key not in moved}
+        if self.aux_target_key in moved:
+            self.aux_target_feature = moved.pop(self.aux_target_key)
+        if moved:
+            logger.info(
+                "CT-VAM takes its cameras and '%s' only: %s left out of its input features.", OBS_STATE, sorted(moved)
+            )
+            self.ignored_features = {**self.ignored_features, **moved}
+
     def validate_features(self) -> None:
+        self.split_training_features()
         used = self.camera_keys  # raises a clear error for a bad camera set-up
         ignored = [k for k in self.image_features if k not in used]
         if ignored:
@@ -363,11 +424,12 @@ class CTVAMConfig(PreTrainedConfig):
         if self.action_feature is None:
             raise ValueError(f"CT-VAM needs '{ACTION}' among the output features.")
         if self.aux_target_key is not None:
-            target = self.input_features.get(self.aux_target_key)
-            if target is None or len(target.shape) != 1:
+            target = self.aux_target_feature
+            if self.aux_target_key in self.input_features or target is None or len(target.shape) != 1:
+                vectors = [k for k, f in {**self.input_features, **self.ignored_features}.items() if len(f.shape) == 1]
                 raise ValueError(
-                    f"aux_target_key '{self.aux_target_key}' must be a vector among the dataset's features; "
-                    f"got {target}. Vectors here: {[k for k, f in self.input_features.items() if len(f.shape) == 1]}."
+                    f"aux_target_key '{self.aux_target_key}' must be a vector among the dataset's features other "
+                    f"than the policy's inputs (cameras, '{OBS_STATE}'); got {target}. Vectors here: {vectors}."
                 )
         for key, ft in self.image_features.items():
             if len(ft.shape) != 3 or ft.shape[0] != 3:

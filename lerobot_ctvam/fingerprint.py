@@ -16,7 +16,12 @@ OBS_FINGERPRINT = "observation.ctvam_fingerprint"
 
 
 def fingerprint_of(config: CTVAMConfig) -> dict:
-    features = {**config.input_features, **config.output_features}
+    """Tasks and the shapes of every feature the checkpoint was trained with: its inputs and outputs, and
+    the training-only aux target and ignored features (input features in checkpoints saved before they were
+    split off, so those keep their fingerprint)."""
+    features = {**config.input_features, **config.output_features, **config.ignored_features}
+    if config.aux_target_key and config.aux_target_feature is not None:
+        features[config.aux_target_key] = config.aux_target_feature
     return {"tasks": list(config.tasks), "features": {key: list(features[key].shape) for key in sorted(features)}}
 
 

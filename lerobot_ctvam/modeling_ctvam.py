@@ -2,6 +2,8 @@
 
 import contextlib
 import json
+import logging
+import time
 from collections import deque
 from contextvars import ContextVar
 from pathlib import Path
@@ -23,11 +25,45 @@ from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.sampling.inpainting import Inpainting, Join, join_for
 from lerobot_ctvam.nn.model import CTVAM, Observation
 from lerobot_ctvam.runtime.openvino_backend import PRECISIONS, OpenVINOCTVAM, graph_cache_root
-from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
+from lerobot_ctvam.processor_ctvam import OBS_TASK_ID, check_saved_processors
 
 # Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3
 # weights named by `vision_backbone` are not fetched again (and need not be reachable offline).
 _LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("ctvam_loading_checkpoint", default=False)
+logger = logging.getLogger(__name__)
+# A normalised state beyond this (training data: about 1-5) is warned about once per episode: wrong units,
+# order or statistics give other actions without any error.
+FAR_STATE_ABS = 10.0
+# Set by from_pretrained(..., allow_missing_fingerprint=True): weights without a fingerprint digest load.
+_ALLOW_MISSING_FINGERPRINT: ContextVar[bool] = ContextVar("ctvam_allow_missing_fingerprint", default=False)
+
+
+def check_local_checkpoint(pretrained_name_or_path) -> None:
+    """Clear errors for a checkpoint folder that is not there or whose config.json is not a CT-VAM's, before
+    LeRobot reports them as an invalid repo id, a bare JSON decoding error or 40 unknown fields. Names that
+    can only be paths (absolute, ./ ~/, more than one '/') must exist; 'namespace/name' may be a Hub repo."""
+    text = str(pretrained_name_or_path)
+    path = Path(text).expanduser()
+    if not path.exists():
+        if text.startswith(("/", ".", "~")) or text.count("/") > 1 or "\\" in text:
+            raise FileNotFoundError(
+                f"No CT-VAM checkpoint at {text}: there is no such directory (a Hub repo id has the form "
+                "'namespace/name')."
+            )
+        return
+    config_file = path / "config.json"
+    if not path.is_dir() or not config_file.is_file():
+        return  # LeRobot's own error names the missing file
+    try:
+        policy_type = json.loads(config_file.read_text()).get("type")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as error:
+        raise ValueError(f"{config_file} is not a valid JSON policy config: {error}") from error
+    if policy_type != CTVAMPolicy.name:
+        raise ValueError(
+            f"{config_file} is the config of policy type {policy_type!r}, not of a CT-VAM ('ctvam'): load it with "
+            "that policy's class (or lerobot.policies.factory.make_policy), or point at a CT-VAM checkpoint."
+        )
+
 
 
 class CTVAMPolicy(PreTrainedPolicy):
@@ -47,7 +83,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.wrist_key = None if wrist_key == self.primary_key else wrist_key
         self.state_dim = config.robot_state_feature.shape[0]
         self.action_dim = config.action_feature.shape[0]
-        aux_dim = config.input_features[config.aux_target_key].shape[0] if config.aux_target_key else 0
+        aux_dim = config.aux_target_feature.shape[0] if config.aux_target_key else 0
         self.model = CTVAM(
             config,
             self.state_dim,
@@ -64,11 +100,18 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.reset()
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+    def from_pretrained(cls, pretrained_name_or_path, *, allow_missing_fingerprint: bool = False, **kwargs):
+        """LeRobot's loader, with clear errors for a missing folder, a config.json of another policy and
+        files that cannot be read. allow_missing_fingerprint: load weights that carry no fingerprint digest
+        (saved before digests existed; the task order of config.json is then taken on trust)."""
+        if kwargs.get("config") is None:
+            check_local_checkpoint(pretrained_name_or_path)
         token = _LOADING_CHECKPOINT.set(True)
+        allow = _ALLOW_MISSING_FINGERPRINT.set(allow_missing_fingerprint)
         try:
             policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         finally:
+            _ALLOW_MISSING_FINGERPRINT.reset(allow)
             _LOADING_CHECKPOINT.reset(token)
         if policy.config.inference_backend != "torch":  # convert now, not in a robot's control loop
             policy.prepare_backend()
@@ -89,14 +132,22 @@ class CTVAMPolicy(PreTrainedPolicy):
         except (OSError, SafetensorError) as error:
             raise ValueError(f"Cannot read the CT-VAM weights {path}: {error}") from error
         expected = {key: tuple(value.shape) for key, value in model.state_dict().items()}
+        if trained_for is None and not _ALLOW_MISSING_FINGERPRINT.get():
+            raise ValueError(
+                f"The CT-VAM weights {path} carry no fingerprint_digest, so nothing shows that config.json's task "
+                f"order ({model.config.tasks}) and feature shapes are the ones they were trained with. If the "
+                "checkpoint predates digests, load it with CTVAMPolicy.from_pretrained(path, "
+                "allow_missing_fingerprint=True) and save_pretrained it again to add one."
+            )
         if trained_for is not None and not torch.equal(trained_for, model.fingerprint_digest.cpu()):
             raise ValueError(
                 f"The CT-VAM weights {path} were trained for another task vocabulary or feature shapes than "
                 f"its config.json describes (tasks in id order: {model.config.tasks}; features: "
                 f"{model.fingerprint['features']}). Was config.json edited, or copied from another checkpoint?"
             )
+        check_saved_processors(checkpoint.files[0].parent)
         model.check_saved_preprocessor(checkpoint.files[0].parent / "policy_preprocessor.json")
-        missing = sorted(set(expected) - set(shapes) - {"fingerprint_digest"})  # older checkpoints have no digest
+        missing = sorted(set(expected) - set(shapes) - {"fingerprint_digest"})  # allowed missing above
         unexpected = sorted(set(shapes) - set(expected))
         mismatched = [
             f"{k}: checkpoint {shapes[k]} vs model {expected[k]}" for k in set(shapes) & set(expected) if shapes[k] != expected[k]
@@ -116,8 +167,12 @@ class CTVAMPolicy(PreTrainedPolicy):
         for step in steps:
             if step.get("registry_name") == "ctvam_task_id":
                 config = step.get("config", {})
-                found = config.get("fingerprint") or {"tasks": config.get("tasks", []), "features": self.fingerprint["features"]}
-                check_fingerprint(self.fingerprint, found, f"The preprocessor {path}")
+                stored = config.get("fingerprint")
+                # The task list the step maps with, and the fingerprint it hands the policy: both must match.
+                used = {"tasks": config.get("tasks", []), "features": (stored or self.fingerprint)["features"]}
+                check_fingerprint(self.fingerprint, used, f"The preprocessor {path}")
+                if stored is not None:
+                    check_fingerprint(self.fingerprint, stored, f"The preprocessor {path}")
 
     def get_optim_params(self) -> list[dict]:
         backbone = [p for p in self.model.backbone.parameters() if p.requires_grad]
@@ -134,6 +189,8 @@ class CTVAMPolicy(PreTrainedPolicy):
         self._obs_history: dict[str, deque[Tensor]] = {
             key: deque(maxlen=self.config.n_obs_steps) for key in self._history_keys
         }
+        self._episode_batch_size: int | None = None  # the batch size the queue and the history hold
+        self._warned_far_state = False
 
     @property
     def _history_keys(self) -> list[str]:
@@ -147,6 +204,15 @@ class CTVAMPolicy(PreTrainedPolicy):
         if missing:
             hint = " Run the batch through the CT-VAM preprocessor first." if OBS_TASK_ID in missing else ""
             raise KeyError(f"CT-VAM batch is missing {missing}; it has {sorted(batch)}.{hint}")
+        keys = (*self._history_keys, OBS_TASK_ID)
+        not_tensors = {k: type(batch[k]).__name__ for k in keys if not isinstance(batch[k], Tensor)}
+        if not_tensors:
+            raise TypeError(f"CT-VAM batch values must be torch tensors; {not_tensors} are not.")
+        sizes = {k: batch[k].shape[0] for k in keys if batch[k].dim() > 0}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"CT-VAM batch keys have different batch sizes (first dimension): {sizes}.")
+        if 0 in sizes.values():
+            raise ValueError(f"CT-VAM got an empty batch (batch size 0): {sizes}.")
         size = self.config.image_size
         time = (self.config.n_obs_steps,) if with_time else ()
         for key in (self.primary_key, self.wrist_key):
@@ -234,6 +300,17 @@ class CTVAMPolicy(PreTrainedPolicy):
     def _remember(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Check the current frame, push it into the history, return a batch whose history keys carry T."""
         self._check_inputs(batch, with_time=False)
+        batch_size = batch[OBS_STATE].shape[0]
+        if self._episode_batch_size not in (None, batch_size):
+            # A queue of B actions and a history of B frames cannot serve another batch size.
+            logger.warning(
+                "CT-VAM got a batch of %d after batches of %d without reset(): starting a new episode (the "
+                "action queue and observation history are dropped). Call policy.reset() at episode starts.",
+                batch_size, self._episode_batch_size,
+            )  # fmt: skip
+            self.reset()
+        self._episode_batch_size = batch_size
+        self._warn_far_state(batch[OBS_STATE])
         stacked = dict(batch)
         for key in self._history_keys:
             history = self._obs_history[key]
@@ -242,6 +319,20 @@ class CTVAMPolicy(PreTrainedPolicy):
                 history.appendleft(batch[key])
             stacked[key] = torch.stack(list(history), dim=1)
         return stacked
+
+    def _warn_far_state(self, state: Tensor) -> None:
+        """Once per episode: a normalised state far outside the training range (wrong units, order, stats)."""
+        if self._warned_far_state:
+            return
+        far = state.abs().amax(dim=0)
+        if far.max() > FAR_STATE_ABS:
+            self._warned_far_state = True
+            logger.warning(
+                "CT-VAM's normalised '%s' reaches |x| = %.3g (entries %s), far outside its training range "
+                "(about 1-5 there): its actions are extrapolated. Check the state's units, order and the "
+                "checkpoint's statistics. (Said once per episode.)",
+                OBS_STATE, far.max().item(), (far > FAR_STATE_ABS).nonzero().view(-1).tolist(),
+            )  # fmt: skip
 
     def _autocast(self):
         if self.config.inference_autocast_bf16:
@@ -293,7 +384,9 @@ class CTVAMPolicy(PreTrainedPolicy):
 
     def init_rtc_processor(self) -> None:
         """LeRobot calls this after setting `config.rtc_config`; "rtc" inpainting guides with it."""
-        self.rtc_processor = RTCProcessor(self.config.rtc_config or RTCConfig())
+        self.rtc_processor = RTCProcessor(
+            self.config.rtc_config or RTCConfig(), trained_mode_supported=self.config.rtc_training_max_delay > 0
+        )
 
     def validate_chunk_input_features(self, features) -> None:
         """lerobot-policy-server's check of the deployment's features (LeRobot `FeatureSpec`s) before it
@@ -332,23 +425,35 @@ class CTVAMPolicy(PreTrainedPolicy):
 
         prev_chunk_left_over: the executing chunk's actions not yet executed (normalised, (T, d_a) or
             (B, T, d_a); index 0 is the action for this observation's step); the new chunk starts from them
-            as `inpainting` says (default `config.inpainting`). LeRobot's engines (lerobot-rollout's RTC
-            engine, lerobot-policy-server) pass T = their RTC execution horizon, a short leftover padded
-            with its last action; rows past H are dropped.
-        inference_delay: the actions that will execute while this chunk is computed: how many leading
-            actions FCI and hard inpainting fix (at least 1; default: the whole leftover), RTC's frozen prefix.
+            as `inpainting` says (default: LeRobot's RTC mode "trained" if the engine runs in it, else
+            `config.inpainting`). LeRobot's engines (lerobot-rollout's RTC engine, lerobot-policy-server)
+            pass T = their RTC execution horizon, a short leftover padded with its last action; rows past H
+            are dropped.
+        inference_delay: d, the actions that will execute while this chunk is computed, an int in [0, H):
+            the clean prefix of "trained", the leading actions FCI and hard inpainting fix (at least 1),
+            RTC's frozen prefix (default: the whole leftover).
         execution_horizon: RTC's guidance horizon (default `config.rtc_config.execution_horizon`).
         """
+        called = time.perf_counter()
         self.eval()
         stacked = self._remember(batch)
         if noise is None:
             noise = uniform_noise((stacked[OBS_STATE].shape[0], self.config.chunk_size, self.action_dim))
         noise = noise.to(stacked[OBS_STATE].device)
         join = join_for(
-            inpainting or self.config.inpainting, prev_chunk_left_over, noise, inference_delay, execution_horizon,
-            self.rtc_processor,
+            inpainting or self._engine_join(), prev_chunk_left_over, noise, inference_delay, execution_horizon,
+            self.rtc_processor, self.config.rtc_training_max_delay,
         )
-        return self._sample(stacked, noise, join)
+        chunk = self._sample(stacked, noise, join)
+        time.sleep(max(0.0, called + self.config.simulated_latency_s - time.perf_counter()))
+        return chunk
+
+    def _engine_join(self) -> Inpainting:
+        """LeRobot's engines ask for trained prefix conditioning through their RTC config's mode."""
+        rtc = self.config.rtc_config
+        if rtc is not None and rtc.enabled and rtc.mode == "trained":
+            return "trained"
+        return self.config.inpainting
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:

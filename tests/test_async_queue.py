@@ -146,6 +146,7 @@ def latency_beyond_window(queue: AsyncChunkQueue, window_s: float) -> float:
     return sum(max(0.0, c.latency_s - window_s) for c in queue.chunks[1:])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_stall_accounting_with_a_known_delay(observation):
     """A policy slowed by D per chunk, dt = 50 ms, K = 4 (window 200 ms). Generous margins: shared CPUs."""

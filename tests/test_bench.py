@@ -71,6 +71,7 @@ def test_step_seconds_reads_the_last_logged_interval():
         step_seconds("Training: 0%| 0/60")
 
 
+@pytest.mark.slow
 def test_policies_without_the_position_target_train_on_a_copy_without_positions(tmp_path):
     """ACT and diffusion would take the sim-only positions as an input the env never gives; CT-VAM learns them."""
     root = tmp_path / "data"

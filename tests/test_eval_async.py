@@ -11,6 +11,8 @@ import pytest
 
 from conftest import write_fetch_checkpoint
 
+pytestmark = pytest.mark.slow  # ctvam-eval-async in the sim
+
 EVAL_ASYNC = str(Path(sys.executable).with_name("ctvam-eval-async"))
 IMAGE = 32
 

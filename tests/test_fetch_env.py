@@ -150,6 +150,7 @@ def test_expert_solves_a_few_seeds(task):
         assert actions.dtype == np.float32 and np.abs(actions).max() <= 1.0
 
 
+@pytest.mark.slow
 def test_lerobot_eval_reports_each_task_with_videos(tmp_path):
     """lerobot-eval itself, with an untrained CT-VAM: per-task and overall success, and videos."""
     out = tmp_path / "eval"
@@ -238,6 +239,7 @@ def test_position_noise_blurs_what_the_expert_sees_not_the_recorded_state():
     assert sum(acted_on_noise) >= len(steps) // 2  # the actions answer a noisy block position
 
 
+@pytest.mark.slow
 def test_importing_the_plugin_loads_no_simulator():
     """LeRobot imports every installed plugin in every process: registering the env must stay light."""
     script = (

@@ -15,6 +15,8 @@ from conftest import write_fetch_checkpoint
 from lerobot_ctvam.envs.config_fetch_sim import FetchSimConfig
 from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES
 
+pytestmark = pytest.mark.slow  # lerobot-rollout on the simulated robot
+
 ROLLOUT = str(Path(sys.executable).with_name("lerobot-rollout"))
 IMAGE = 32
 COMMAND = dict.fromkeys(ROBOT_ACTION_NAMES, 0.0)

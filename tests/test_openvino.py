@@ -11,6 +11,8 @@ from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, graph_cache_root
 
+pytestmark = pytest.mark.slow  # OpenVINO conversions, 4-10 s each
+
 H, D = 8, 4  # the tiny config's chunk and action dims
 HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 

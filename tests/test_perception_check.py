@@ -55,6 +55,7 @@ def constant_head_checkpoint(path, mean: np.ndarray, std: np.ndarray, bias: np.n
     return path
 
 
+@pytest.mark.slow
 def test_errors_are_in_dataset_units_per_task_on_all_and_first_frames(recording, tmp_path):
     mean, std = np.array([1.3, 0.7, 0.4, 1.3, 0.7, 0.5]), np.array([0.1, 0.2, 0.05, 0.1, 0.1, 0.1])
     bias = np.array([0.5, -1.0, 0.2, 0.0, 1.5, -0.3])

@@ -45,6 +45,7 @@ def recorded(tmp_path_factory) -> tuple[RecordConfig, Path]:
     return cfg, root
 
 
+@pytest.mark.slow
 def test_dataset_loads_with_both_views_state_action_and_tasks(recorded):
     cfg, root = recorded
     dataset = LeRobotDataset(cfg.repo_id, root=root)
@@ -105,6 +106,7 @@ def test_reach_records_a_block_where_push_draws_one_so_the_stats_describe_real_b
     assert np.all(block_std < spread), block_std  # the spread of real blocks, not of "block or no block"
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_dataset(recorded, tmp_path):
     cfg, root = recorded
     again = tmp_path / "again"
@@ -149,6 +151,7 @@ def test_bad_arguments_raise_value_error(tmp_path, args, message):
     assert message in str(config_error(tmp_path / "out", *args))
 
 
+@pytest.mark.slow
 def test_per_task_episode_counts(tmp_path):
     root = tmp_path / "counts"
     record(make_config(root, "--tasks=reach,push", "--episodes_per_task=1", "--episodes={reach: 3}"))
@@ -159,6 +162,7 @@ def test_per_task_episode_counts(tmp_path):
     assert counts == {TASKS["reach"].description: 3, TASKS["push"].description: 1}
 
 
+@pytest.mark.slow
 def test_cli_prints_a_clear_error(tmp_path):
     root = tmp_path / "busy"
     root.mkdir()
@@ -171,6 +175,7 @@ def test_cli_prints_a_clear_error(tmp_path):
     assert "not empty; pass --overwrite=true" in result.stderr and "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
 def test_parallel_recording_writes_the_same_dataset(recorded, tmp_path):
     """Two worker processes (tasks side by side), merged: the one-process dataset, frame for frame and in order."""
     cfg, root = recorded

@@ -23,6 +23,8 @@ from conftest import write_fetch_checkpoint
 from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES
 from lerobot_ctvam.envs.fetch_spec import CAMERAS
 
+pytestmark = pytest.mark.slow  # lerobot-policy-server and lerobot-rollout processes
+
 BIN = Path(sys.executable).parent
 IMAGE = 32
 FPS = 25

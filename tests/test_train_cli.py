@@ -2,11 +2,13 @@
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
@@ -14,6 +16,8 @@ from lerobot.utils.constants import OBS_STATE
 
 from conftest import PRIMARY, TINY, WRIST
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+
+pytestmark = pytest.mark.slow  # lerobot-train end to end
 
 LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
 # conftest.TINY as CLI flags (device stays LeRobot's choice, which is the CPU here)
@@ -62,7 +66,8 @@ def test_lerobot_train_checkpoint_resume_and_act(tiny_dataset, tmp_path):
         [f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}", "--resume=true", "--steps=6"],
         cwd=tmp_path,
     )
-    assert "Resuming" in log or "resum" in log.lower()
+    # It went on from step 4: its first logged step is 6 (log_freq 2), where a fresh run would log 2 and 4 first.
+    assert re.findall(r"step:(\d+)", log) == ["6"], re.findall(r"step:\S+", log)
     assert (out / "checkpoints" / "000006").is_dir()
     assert json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())["step"] == 6
 

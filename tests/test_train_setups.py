@@ -16,6 +16,8 @@ from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_K
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from test_train_cli import TINY_FLAGS, run
 
+pytestmark = pytest.mark.slow  # lerobot-train runs
+
 
 def train(dataset_root, out, *flags, env=None):
     return run(

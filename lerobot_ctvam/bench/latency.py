@@ -4,6 +4,7 @@ cameras, 8-D state, 7-D action) with random initial weights."""
 
 import multiprocessing
 import os
+import resource
 import statistics
 import tempfile
 import time

@@ -73,3 +73,25 @@ def plot_curve(points: list[dict], tasks: list[str], path: Path, title: str) -> 
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8, frameon=False)
     _save(fig, path)
+
+
+def plot_success_against_delay(points: list[dict], path: Path, title: str) -> None:
+    """One line per (runtime, join): success % against the inference delay, with Wilson intervals."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for runtime, join in dict.fromkeys((p["runtime"], p["join"]) for p in points):
+        line = sorted((p for p in points if (p["runtime"], p["join"]) == (runtime, join) and p["episodes"]), key=lambda p: p["delay"])
+        if not line:
+            continue
+        x = [p["delay"] for p in line]
+        rate = [100 * p["successes"] / p["episodes"] for p in line]
+        low, high = zip(*(wilson_interval(p["successes"], p["episodes"]) for p in line), strict=True)
+        label = runtime if join == "-" else f"{runtime}, {join}"
+        ax.errorbar(x, rate, yerr=[[r - 100 * lo for r, lo in zip(rate, low)], [100 * hi - r for r, hi in zip(rate, high)]],
+                    marker="o", capsize=3, label=label)  # fmt: skip
+    ax.set(xlabel="inference delay d (actions)", ylabel="success % (95% Wilson interval)", title=title, ylim=(0, 100))
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.legend(fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

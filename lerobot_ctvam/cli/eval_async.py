@@ -50,8 +50,9 @@ PLOTTED_MODES = ("sync", "async", "fci")  # the action-trace figure: the two anc
 class AsyncEvalConfig(EvalPipelineConfig):
     # Control period dt in seconds (0.04 = 25 Hz, Fetch's rate).
     control_period_s: float = 0.04
-    # Execution modes to compare, each on the same seeds: sync, async (no inpainting), hard, fci, rtc.
-    modes: list[str] = field(default_factory=lambda: list(MODES))
+    # Execution modes to compare, each on the same seeds: sync, async (no inpainting), and the joins trained
+    # (a checkpoint trained with rtc_training_max_delay > 0), fci, hard, rtc.
+    modes: list[str] = field(default_factory=lambda: ["sync", "async", "hard", "fci", "rtc"])
     # K_ov: actions left in the plan when the next inference starts (async modes).
     overlap: int = 4
     # Set K_ov = ceil(L / dt) from the measured latency L, within [overlap_min, overlap_max].

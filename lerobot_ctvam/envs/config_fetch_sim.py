@@ -23,6 +23,11 @@ class FetchSimConfig(RobotConfig):
         arm holds; no step counts), as a robot waits while its scene is set up again. The policy keeps
         running and sees the new scene, so the next episode does not start on the last one's plan.
     results_path: where `disconnect` writes the episodes' outcomes as JSON (None: log them only).
+    real_time: the sim's own stepping and rendering count as robot time, so the arm steps once per period
+        of wall time as hardware does (needs a sim step shorter than the period). False: robot time leaves
+        them out, so a slow CPU renderer does not cost the policy periods. LeRobot's RTC engine estimates
+        its inference delay in wall time; with real_time the actions executed during an inference match
+        that estimate (`ctvam-bench delays` uses it).
     """
 
     task: str = "push"
@@ -32,6 +37,7 @@ class FetchSimConfig(RobotConfig):
     episode_length: int = EPISODE_LENGTH
     reset_pause_s: float = 1.0
     results_path: Path | None = None
+    real_time: bool = False
 
     def __post_init__(self):
         super().__post_init__()

@@ -136,6 +136,7 @@ class FetchEnv(gym.Env):
         self._max_episode_steps = episode_length  # read by lerobot-eval's rollout loop
         self._sizes = (observation_height, observation_width, visualization_height, visualization_width)
         self._sim = None  # built at the first reset: LeRobot's make_env builds envs to take their factories
+        self._closed = False
         self._steps = 0
         self._goal_obs: dict[str, np.ndarray] = {}
 
@@ -158,6 +159,7 @@ class FetchEnv(gym.Env):
         names one start. ``info["resampled_starts"]`` says how many starts were drawn again.
         """
         super().reset(seed=seed)
+        self._closed = False
         if self._sim is None:
             self._open_sim()
         self._goal_obs, _ = self._sim.reset(seed=seed)
@@ -186,9 +188,15 @@ class FetchEnv(gym.Env):
         return bool(self._sim._is_success(self._goal_obs["achieved_goal"], self._goal_obs["desired_goal"]))
 
     def step(self, action: np.ndarray):
-        action = np.asarray(action, dtype=np.float32)
+        self._require_sim("step")
+        try:
+            action = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"Fetch actions are 4 numbers [dx, dy, dz, gripper], got {action!r}: {error}") from error
         if action.shape != self.action_space.shape:
             raise ValueError(f"Fetch actions have shape {self.action_space.shape}, got {action.shape}.")
+        if not np.isfinite(action).all():  # MuJoCo would integrate a NaN target into a jump of the gripper
+            raise ValueError(f"Fetch actions must be finite, got {action.tolist()}.")
         self._goal_obs, reward, _, _, sim_info = self._sim.step(action)
         self._steps += 1
         is_success = bool(sim_info["is_success"])
@@ -198,9 +206,16 @@ class FetchEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         """External view at the visualization size, for lerobot-eval's videos."""
+        self._require_sim("render")
         return self._render(self._video_renderer, CAMERAS["external"])
 
+    def _require_sim(self, method: str) -> None:
+        if self._sim is None:
+            when = "after close()" if self._closed else "before reset()"
+            raise RuntimeError(f"FetchEnv.{method}() {when}: call reset() to start an episode first.")
+
     def sim_state(self) -> SimState:
+        self._require_sim("sim_state")
         sim_obs = self._goal_obs  # Fetch's goal-env observation; its vector starts with the grip position
         return SimState(
             grip_pos=sim_obs["observation"][:3].copy(),
@@ -214,6 +229,7 @@ class FetchEnv(gym.Env):
             self._video_renderer.close()
             self._sim.close()
             self._sim = None
+        self._closed = True
 
     def _render(self, renderer: mujoco.Renderer, camera: str) -> np.ndarray:
         renderer.update_scene(self._sim.data, camera=camera)

@@ -98,9 +98,16 @@ class FetchSim(Robot):
                 if set(action) <= set(ROBOT_STATE_NAMES) else ""
             )
             raise KeyError(f"fetch_sim action is missing {missing}; it has {sorted(action)}{hint}.")
-        command = np.clip(np.array([float(action[n]) for n in ROBOT_ACTION_NAMES], dtype=np.float32), -1.0, 1.0)
-        if not np.isfinite(command).all():
+        values = []
+        for name in ROBOT_ACTION_NAMES:
+            try:
+                values.append(float(action[name]))
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"fetch_sim action '{name}' must be a number, got {action[name]!r}.") from error
+        # Checked before clipping: np.clip turns +-inf into +-1, a full-speed command nobody sent.
+        if not np.isfinite(values).all():
             raise ValueError(f"fetch_sim got a non-finite action {action}.")
+        command = np.clip(np.array(values, dtype=np.float32), -1.0, 1.0)
         if self._last_step_s is None:
             self._last_step_s = time.perf_counter() - self.period_s
         if self._in_reset_pause():
@@ -182,9 +189,11 @@ class FetchSim(Robot):
             self._last_command, self._gripper = command, float(command[3])
         started = time.perf_counter()
         self._observation, _, terminated, truncated, info = self._env.step(command)
-        # Robot time leaves out the sim's own stepping and rendering (tens of ms on a CPU renderer).
+        # Robot time leaves out the sim's own stepping and rendering (tens of ms on a CPU renderer), unless
+        # real_time: then the period runs from the step's start, as on hardware.
         done = time.perf_counter()
-        self._last_step_s = self._last_step_s + self.period_s + (done - started) if held else done
+        sim_s = 0.0 if self.config.real_time else done - started
+        self._last_step_s = self._last_step_s + self.period_s + sim_s if held else started + sim_s
         episode["steps"] += 1
         episode["held_steps"] += held
         if terminated or truncated:

@@ -15,9 +15,12 @@ from lerobot_ctvam.sampling.flow import (
     euler_sample,
     interpolate,
     masked_mse,
+    prefix_mask,
     sample_flow_time,
+    sample_prefix_length,
     uniform_noise,
     velocity_target,
+    with_clean_prefix,
 )
 from lerobot_ctvam.nn.fusion import WristQueryFusion
 from lerobot_ctvam.sampling.inpainting import Join
@@ -43,7 +46,7 @@ class Runtime(Protocol):
 
 
 class FlowTimeEmbedding(nn.Module):
-    """e(tau): sinusoidal features of tau in [0, 1] followed by an MLP."""
+    """e(tau): sinusoidal features of tau in [0, 1] followed by an MLP; tau (B,) -> (B, d), (B, H) -> (B, H, d)."""
 
     def __init__(self, dim: int):
         super().__init__()
@@ -53,7 +56,7 @@ class FlowTimeEmbedding(nn.Module):
     def forward(self, tau: Tensor) -> Tensor:
         half = self.dim // 2
         freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
-        angles = 1000.0 * tau[:, None].float() * freqs[None]
+        angles = 1000.0 * tau[..., None].float() * freqs
         return self.mlp(torch.cat([angles.sin(), angles.cos()], dim=-1).to(self.mlp[0].weight.dtype))
 
 
@@ -187,9 +190,10 @@ class CTVAM(nn.Module):
         return memories, perceived
 
     def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
-        """v_theta(A_tau, tau, C): (B, H, d_a), (B,) -> (B, H, d_a)."""
+        """v_theta(A_tau, tau, C): (B, H, d_a), tau (B,) or one per action (B, H) -> (B, H, d_a)."""
         x = self.action_encoder(noised_actions) + self.action_pos_embed
         time_emb = self.time_embed(tau)
+        time_emb = time_emb[:, None] if tau.dim() == 1 else time_emb  # (B, 1 or H, d)
         for layer, memory_kv in zip(self.layers, memory, strict=True):
             x = layer(x, memory_kv, time_emb)
         v = self.head(self.head_norm(x).flatten(1))
@@ -205,12 +209,18 @@ class CTVAM(nn.Module):
     ) -> tuple[Tensor, Tensor | None]:
         """Rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss), padding masked if
         configured; plus aux_loss_weight x the perception head's MSE to aux_target (B, d_t) when it has one.
+        With rtc_training_max_delay = m > 0, the first d ~ U{0..m} actions of each sample enter clean at
+        their own flow time 1 and are left out of the loss: the model learns to continue an executed prefix.
         Returns (loss, the perception MSE or None)."""
         noise = uniform_noise(actions.shape, device=actions.device, dtype=actions.dtype)
         tau = sample_flow_time(actions.shape[0], self.config.tau_min, self.config.tau_max, device=actions.device)
+        mask = torch.ones_like(actions, dtype=torch.bool)
+        if self.config.rtc_training_max_delay:
+            prefix_length = sample_prefix_length(actions.shape[0], self.config.rtc_training_max_delay, actions.device)
+            tau = with_clean_prefix(tau, prefix_length, actions.shape[1])  # (B, H)
+            mask = mask & ~prefix_mask(prefix_length, actions.shape[1], actions.device)[..., None]
         memory, perceived = self._encode(obs)
         pred = self.velocity(interpolate(noise, actions, tau), tau, memory)
-        mask = torch.ones_like(actions, dtype=torch.bool)
         if action_is_pad is not None and self.config.do_mask_loss_for_padding:
             mask = mask & ~action_is_pad[..., None]
         loss = masked_mse(pred, velocity_target(noise, actions), mask, reduction)
@@ -238,7 +248,7 @@ class CTVAM(nn.Module):
 
         if join.guidance is not None:
             velocity = join.guidance(velocity)
-        return euler_sample(velocity, noise, self.config.num_inference_steps, join.overlap)
+        return euler_sample(velocity, noise, self.config.num_inference_steps, join.overlap, join.prefix)
 
     def gate_values(self) -> dict[str, float]:
         """Mean learned gates over decoder layers (TARS mode only), for the training log."""

@@ -120,6 +120,6 @@ class TARSLayer(nn.Module):
         )
 
     def forward(self, x: Tensor, memory_kv: dict[str, KV], time_emb: Tensor) -> Tensor:
-        """x (B, H, d), time_emb (B, d) -> (B, H, d)."""
+        """x (B, H, d), time_emb (B, 1, d) for one flow time per chunk or (B, H, d) for one per action -> (B, H, d)."""
         x = x + self.attn(x, memory_kv)
-        return x + self.ffn(self.norm_ffn(x) + time_emb[:, None])
+        return x + self.ffn(self.norm_ffn(x) + time_emb)

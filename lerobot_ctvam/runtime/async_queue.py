@@ -21,24 +21,75 @@ unnormalises each action on its way out.
 """
 
 import math
+import queue
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor, wait
+from concurrent.futures import Future, wait
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
-from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.sampling.flow import uniform_noise
+from lerobot_ctvam.sampling.inpainting import INPAINTING_MODES, Inpainting
 
-Mode = Literal["sync", "async", "hard", "fci", "rtc"]
-MODES: tuple[Mode, ...] = ("sync", "async", "hard", "fci", "rtc")
-INPAINTING_MODES = {"hard", "fci", "rtc"}  # need CT-VAM's sampler (`prev_chunk_left_over`)
+# sync: each chunk whole, then wait; async: the next chunk computed while K_ov actions run, leftover
+# ignored; then every join of the leftover that CT-VAM's sampler has (`sampling.inpainting`).
+LEFTOVER_JOINS: tuple[Inpainting, ...] = tuple(m for m in INPAINTING_MODES if m != "none")
+MODES: tuple[str, ...] = ("sync", "async", *LEFTOVER_JOINS)
+
+
+class DaemonWorker:
+    """Runs submitted calls one after another on a daemon thread: a ThreadPoolExecutor(max_workers=1)
+    whose thread never holds process exit. Python joins an executor's (non-daemon) threads at exit, so an
+    inference stuck in the worker kept a Ctrl-C'd process alive; a daemon thread is dropped at exit.
+
+    `shutdown` is safe from a signal handler: it sets a flag and puts to a SimpleQueue (re-entrant), and
+    the worker thread itself cancels the calls it has not started."""
+
+    def __init__(self, name: str):
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn, *args) -> Future:
+        if self._stopped:
+            raise RuntimeError("The inference worker is shut down.")
+        future: Future = Future()
+        self._calls.put((future, fn, args))
+        return future
+
+    def shutdown(self) -> None:
+        """Start no further call; the one running (if any) finishes on its own, unwaited."""
+        self._stopped = True
+        self._calls.put(None)
+
+    def _run(self) -> None:
+        while (call := self._calls.get()) is not None:
+            future, fn, args = call
+            if self._stopped:
+                future.cancel()
+                continue
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                result = fn(*args)
+            except BaseException as error:  # noqa: BLE001  (handed to the caller, as an executor does)
+                future.set_exception(error)
+            else:
+                future.set_result(result)
+        while True:  # calls submitted after the stop: cancelled, never run
+            try:
+                call = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            if call is not None:
+                call[0].cancel()
 
 
 def chunk_length(policy: PreTrainedPolicy) -> int:
@@ -89,11 +140,13 @@ class AsyncChunkQueue:
     """
 
     LATENCY_WINDOW = 5  # latencies the adaptive overlap looks back on
+    POLL_S = 0.02  # how often a select_action waiting for a chunk checks whether close() was called
+    EXIT_TIMEOUT_S = 1.0  # leaving a `with` block by an exception waits at most this for the inference
 
     def __init__(
         self,
         policy: PreTrainedPolicy,
-        mode: Mode = "fci",
+        mode: str = "fci",
         overlap: int = 4,
         control_period_s: float = 0.04,
         chunk_size: int | None = None,
@@ -104,7 +157,7 @@ class AsyncChunkQueue:
     ):
         if mode not in MODES:
             raise ValueError(f"Unknown mode {mode!r}; choose from {MODES}.")
-        if mode in INPAINTING_MODES and not isinstance(policy, CTVAMPolicy):
+        if mode in LEFTOVER_JOINS and not isinstance(policy, CTVAMPolicy):
             raise ValueError(f"Mode {mode!r} inpaints through CT-VAM's sampler; {type(policy).__name__} has none.")
         if policy.config.n_obs_steps > 1:
             # The worker sees only the observations inference starts from, so a history would skip frames.
@@ -134,7 +187,7 @@ class AsyncChunkQueue:
         # Re-entrant: a signal handler (Ctrl-C) that calls close() or reset() runs in the thread that
         # may be inside select_action, holding the lock.
         self._lock = threading.RLock()
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ctvam-inference")
+        self._worker = DaemonWorker("ctvam-inference")
         self._closed = False
         self.reset()
 
@@ -159,28 +212,37 @@ class AsyncChunkQueue:
 
     def close(self, timeout: float | None = None) -> None:
         """Stop the worker, waiting at most ``timeout`` seconds (None: no limit) for an inference in
-        flight. Idempotent, and safe from a signal handler that interrupted select_action."""
+        flight; after that, every select_action raises (one waiting for a chunk in another thread within
+        POLL_S). An inference still running is abandoned: its daemon thread never holds process exit.
+        Idempotent, and safe from a signal handler that interrupted select_action."""
         if self._closed:
             return
-        # The flag before the lock: a control loop in another thread that takes the lock step after step
-        # (Python's locks are not fair) raises at its next step instead of holding this call off.
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        # The flag before the lock: a control loop in another thread that waits for a chunk, or takes the
+        # lock step after step (Python's locks are not fair), raises instead of holding this call off.
         self._closed = True
-        with self._lock:
-            self._drop_pending(timeout)
-            self._worker.shutdown(wait=timeout is None, cancel_futures=True)
+        if self._lock.acquire(timeout=-1 if deadline is None else max(0.0, deadline - time.monotonic())):
+            try:
+                self._drop_pending(None if deadline is None else max(0.0, deadline - time.monotonic()), cancel=False)
+            finally:
+                self._lock.release()
+        self._worker.shutdown()
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        # On an exception (Ctrl-C among them) the process is likely on its way out: a bounded wait.
+        self.close(timeout=None if exc_type is None else self.EXIT_TIMEOUT_S)
 
-    def _drop_pending(self, timeout: float | None = None) -> None:
+    def _drop_pending(self, timeout: float | None = None, cancel: bool = True) -> None:
         """Forget the inference in flight, waiting (at most ``timeout`` s) for it to finish: its result
-        (or error) belongs to a dropped plan."""
+        (or error) belongs to a dropped plan. cancel=False leaves a call not yet started to the worker
+        (close: Future.cancel would wake the waiter of a select_action that a signal handler interrupted,
+        from inside that handler)."""
         pending = getattr(self, "_pending", None)
         self._pending = None
-        if pending is not None and not pending[0].cancel():
+        if pending is not None and not (cancel and pending[0].cancel()):
             wait([pending[0]], timeout=timeout)
 
     # ----- control step -------------------------------------------------------------------------
@@ -205,6 +267,8 @@ class AsyncChunkQueue:
             action, chunk_id, index = self._plan[0]
             # If the postprocessor raises, the action stays first in the plan and is not counted as executed.
             out = action if self.postprocessor is None else self.postprocessor(action)
+            if self._closed:  # closed meanwhile (a signal handler, another thread): no action after close()
+                raise RuntimeError("AsyncChunkQueue was closed during select_action; no action is returned.")
             self._plan.popleft()
             self.executed.append(ExecutedStep(action, chunk_id, index, wait_s))
             self._step += 1
@@ -235,7 +299,7 @@ class AsyncChunkQueue:
         if isinstance(self.policy, CTVAMPolicy):
             shape = (batch[OBS_STATE].shape[0], chunk_length(self.policy), self.policy.action_dim)
             noise = uniform_noise(shape, generator=self._generator)
-            inpainting = self.mode if self.mode in INPAINTING_MODES else "none"
+            inpainting = self.mode if self.mode in LEFTOVER_JOINS else "none"
             # The K_ov leftover actions execute while this chunk is computed: the inference delay.
             delay = None if y_ov is None else y_ov.shape[1]
             chunk = self.policy.predict_action_chunk(
@@ -253,6 +317,10 @@ class AsyncChunkQueue:
         """Wait for the pending chunk and append its actions from index K to the (empty) plan."""
         future, overlap, start_step = self._pending
         start = time.perf_counter()
+        while not future.done():  # polled, so that close() (from anywhere) ends the wait
+            if self._closed:
+                raise RuntimeError("AsyncChunkQueue was closed while select_action waited for a chunk.")
+            wait([future], timeout=self.POLL_S)
         try:
             actions, latency = future.result()
         finally:

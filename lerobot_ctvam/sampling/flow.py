@@ -25,9 +25,27 @@ def sample_flow_time(batch_size: int, tau_min: float, tau_max: float, device=Non
 
 
 def interpolate(noise: Tensor, actions: Tensor, tau: Tensor) -> Tensor:
-    """A_tau = (1 - tau) eps + tau A, with tau (B,) broadcast over the chunk."""
-    tau = tau.view(-1, *([1] * (actions.dim() - 1)))
+    """A_tau = (1 - tau) eps + tau A, with tau (B,) broadcast over the chunk, or (B, H): one per action."""
+    tau = tau.reshape(*tau.shape, *([1] * (actions.dim() - tau.dim())))
     return (1 - tau) * noise + tau * actions
+
+
+def sample_prefix_length(batch_size: int, max_delay: int, device=None) -> Tensor:
+    """Trained prefix conditioning: d ~ U{0, ..., max_delay} clean leading actions per sample; shape (B,)."""
+    return torch.randint(0, max_delay + 1, (batch_size,), device=device)
+
+
+def prefix_mask(prefix_length: Tensor | int, chunk_size: int, device=None) -> Tensor:
+    """(B, H) or (1, H) bool: True at the first prefix_length actions of each sample."""
+    positions = torch.arange(chunk_size, device=device)
+    return positions[None] < torch.as_tensor(prefix_length, device=device).reshape(-1, 1)
+
+
+def with_clean_prefix(tau: Tensor, prefix_length: Tensor | int, chunk_size: int) -> Tensor:
+    """Per-action flow time (B, H): tau (B,) everywhere but the first prefix_length actions, which are
+    given clean, at their own flow time 1 (the training-time form of real-time chunking)."""
+    is_prefix = prefix_mask(prefix_length, chunk_size, tau.device)
+    return torch.where(is_prefix, torch.ones_like(tau)[:, None], tau[:, None])
 
 
 def velocity_target(noise: Tensor, actions: Tensor) -> Tensor:
@@ -65,15 +83,30 @@ class Overlap:
         return (1 - tau) * self.noise + tau * self.actions
 
 
-def euler_sample(velocity: VelocityFn, noise: Tensor, num_steps: int, overlap: Overlap | None = None) -> Tensor:
-    """Integrate dA/dtau = v from tau=0 to 1 in num_steps Euler steps; noise (B, H, d_a) -> (B, H, d_a)."""
+def euler_sample(
+    velocity: VelocityFn, noise: Tensor, num_steps: int, overlap: Overlap | None = None, prefix: Tensor | None = None
+) -> Tensor:
+    """Integrate dA/dtau = v from tau=0 to 1 in num_steps Euler steps; noise (B, H, d_a) -> (B, H, d_a).
+
+    overlap: leading actions put back on their path after every step (FCI) or clamped (hard).
+    prefix: (B, d, d_a) leading actions given clean at flow time 1 in every step (a model trained with
+    prefix conditioning); the velocity then gets one flow time per action, (B, H), instead of (B,).
+    """
     a = noise.clone()
     k = 0 if overlap is None else overlap.actions.shape[1]
-    if overlap is not None:
-        a[:, :k] = overlap.at(0.0)
+    d = 0 if prefix is None else prefix.shape[1]
+
+    def constrain(a: Tensor, tau: float) -> Tensor:
+        if overlap is not None:
+            a[:, :k] = overlap.at(tau)
+        if d:
+            a[:, :d] = prefix
+        return a
+
+    a = constrain(a, 0.0)
     tau = torch.zeros(noise.shape[0], device=noise.device, dtype=noise.dtype)
     for i in range(num_steps):
-        a = a + velocity(a, tau + i / num_steps) / num_steps
-        if overlap is not None:
-            a[:, :k] = overlap.at((i + 1) / num_steps)
+        tau_i = tau + i / num_steps
+        a = a + velocity(a, with_clean_prefix(tau_i, d, noise.shape[1]) if d else tau_i) / num_steps
+        a = constrain(a, (i + 1) / num_steps)
     return a

@@ -5,6 +5,9 @@
 --inference.type=rtc`), the policy server and our `AsyncChunkQueue` alike, and `join_for` turns them
 into what the Euler loop needs:
 
+* ``trained``: the first min(d, m) actions are given clean, at their own flow time 1, to a model trained
+  to continue such a prefix (``rtc_training_max_delay`` = m > 0: the training-time form of real-time
+  chunking); the rest of the K actions, if any, join as in ``fci``;
 * ``fci``: the first K actions are kept on the flow path (1 - tau) eps + tau Y_ov (`flow.Overlap`), so
   the new chunk starts with exactly the leftover Y_ov at tau = 1 (the paper's flow-consistent inpainting);
 * ``hard``: those K actions are clamped to Y_ov at every Euler step;
@@ -12,10 +15,12 @@ into what the Euler loop needs:
   the leftover with prefix weights over the execution horizon; the chunk only approaches Y_ov;
 * ``none``: the leftover is ignored.
 
-K = the inference delay (the actions that execute while the chunk is computed, at least 1), at most
+d = the inference delay (the actions that execute while the chunk is computed), K = max(d, 1), at most
 the leftover's length. Everything is in the policy's normalised action space.
 """
 
+import numbers
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -26,8 +31,11 @@ from torch import Tensor
 
 from lerobot_ctvam.sampling.flow import Overlap, VelocityFn
 
-Inpainting = Literal["fci", "hard", "rtc", "none"]
-INPAINTING_MODES: tuple[Inpainting, ...] = ("fci", "hard", "rtc", "none")
+Inpainting = Literal["trained", "fci", "hard", "rtc", "none"]
+INPAINTING_MODES: tuple[Inpainting, ...] = ("trained", "fci", "hard", "rtc", "none")
+# Normalised actions lie in [-1, 1] (MIN_MAX; sampled chunks overshoot a little): a leftover far outside was
+# not made by this policy, or was passed after its postprocessor.
+LEFTOVER_RANGE = 3.0
 
 
 def batched_leftover(prev_chunk_left_over: Tensor, batch_size: int, chunk_size: int) -> Tensor:
@@ -44,10 +52,12 @@ def batched_leftover(prev_chunk_left_over: Tensor, batch_size: int, chunk_size: 
 
 @dataclass
 class Join:
-    """What the Euler loop applies: an overlap put back after every step, and/or a guided velocity."""
+    """What the Euler loop applies: a clean prefix at flow time 1, an overlap put back after every step,
+    and/or a guided velocity."""
 
     overlap: Overlap | None = None
     guidance: Callable[[VelocityFn], VelocityFn] | None = None
+    prefix: Tensor | None = None  # (B, d, d_a)
 
 
 def rtc_guidance(processor: RTCProcessor, leftover: Tensor, inference_delay: int, execution_horizon: int | None):
@@ -72,6 +82,43 @@ def rtc_guidance(processor: RTCProcessor, leftover: Tensor, inference_delay: int
     return guide
 
 
+def checked_delay(inference_delay, chunk_size: int) -> int | None:
+    """``inference_delay`` as an int in [0, H), or a clear error naming it."""
+    if inference_delay is None:
+        return None
+    if isinstance(inference_delay, bool) or not isinstance(inference_delay, numbers.Integral):
+        raise TypeError(f"inference_delay must be an int (actions), got {inference_delay!r}.")
+    if not 0 <= inference_delay < chunk_size:
+        raise ValueError(
+            f"inference_delay={inference_delay} is outside [0, {chunk_size}): the chunk of H = {chunk_size} actions "
+            "would have no action left after it. Train a longer --policy.chunk_size for this latency."
+        )
+    return int(inference_delay)
+
+
+def checked_leftover(prev_chunk_left_over, action_dim: int) -> Tensor:
+    """``prev_chunk_left_over`` as a finite tensor of this action size, or a clear error naming it."""
+    if not isinstance(prev_chunk_left_over, Tensor):
+        raise TypeError(
+            f"prev_chunk_left_over must be a torch.Tensor of normalised actions, got {type(prev_chunk_left_over).__name__}."
+        )
+    if prev_chunk_left_over.shape[-1:] != (action_dim,):
+        raise ValueError(
+            f"prev_chunk_left_over has shape {tuple(prev_chunk_left_over.shape)}: its last dim must be the policy's "
+            f"{action_dim} action dims."
+        )
+    if not torch.isfinite(prev_chunk_left_over).all():
+        raise ValueError("prev_chunk_left_over contains NaN or inf.")
+    if prev_chunk_left_over.numel() and prev_chunk_left_over.abs().max() > LEFTOVER_RANGE:
+        warnings.warn(
+            f"prev_chunk_left_over reaches |a| = {prev_chunk_left_over.abs().max().item():.3g}, far outside the "
+            "normalised action range [-1, 1]: pass the executing chunk's actions as the policy returned them, "
+            "before the postprocessor.",
+            stacklevel=3,
+        )
+    return prev_chunk_left_over
+
+
 def join_for(
     mode: Inpainting,
     prev_chunk_left_over: Tensor | None,
@@ -79,20 +126,31 @@ def join_for(
     inference_delay: int | None,
     execution_horizon: int | None,
     rtc_processor: RTCProcessor,
+    trained_max_delay: int = 0,
 ) -> Join:
-    """The join of ``prev_chunk_left_over`` into a chunk sampled from ``noise`` (B, H, d_a)."""
+    """The join of ``prev_chunk_left_over`` into a chunk sampled from ``noise`` (B, H, d_a).
+    trained_max_delay: the checkpoint's ``rtc_training_max_delay`` (how long a clean prefix it learned)."""
     if mode not in INPAINTING_MODES:
         raise ValueError(f"Unknown inpainting {mode!r}; choose from {list(INPAINTING_MODES)}.")
+    if mode == "trained" and trained_max_delay <= 0:
+        raise ValueError(
+            "inpainting='trained' needs a checkpoint trained with prefix conditioning "
+            "(--policy.rtc_training_max_delay > 0); this one was not: use 'fci'."
+        )
+    batch_size, chunk_size, action_dim = noise.shape
+    delay = checked_delay(inference_delay, chunk_size)
     if prev_chunk_left_over is None or mode == "none":
         return Join()
-    batch_size, chunk_size, action_dim = noise.shape
-    leftover = batched_leftover(prev_chunk_left_over.to(noise.device, noise.dtype), batch_size, chunk_size)
-    if leftover.shape[-1] != action_dim:
-        raise ValueError(f"prev_chunk_left_over has {leftover.shape[-1]} action dims; the policy has {action_dim}.")
+    leftover = checked_leftover(prev_chunk_left_over, action_dim)
+    leftover = batched_leftover(leftover.to(noise.device, noise.dtype), batch_size, chunk_size)
     if leftover.shape[1] == 0:
         return Join()
-    delay = leftover.shape[1] if inference_delay is None else inference_delay
+    delay = leftover.shape[1] if delay is None else delay
     if mode == "rtc":
         return Join(guidance=rtc_guidance(rtc_processor, leftover, delay, execution_horizon))
     k = min(max(delay, 1), leftover.shape[1])
-    return Join(overlap=Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode=mode))
+    if mode != "trained":
+        return Join(overlap=Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode=mode))
+    d = min(delay, trained_max_delay, leftover.shape[1])
+    rest = Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode="fci") if k > d else None
+    return Join(overlap=rest, prefix=leftover[:, :d] if d else None)
