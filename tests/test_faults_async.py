@@ -21,12 +21,13 @@ TESTS = Path(__file__).parent
 
 
 class StuckPolicy(CTVAMPolicy):
-    """predict_action_chunk blocks until `release` is set (an inference that hangs)."""
+    """predict_action_chunk blocks until `release` is set, or `stuck_s` passed (an inference that hangs)."""
 
     release: threading.Event
+    stuck_s: float | None = None
 
     def predict_action_chunk(self, batch, **kwargs):
-        self.release.wait()
+        self.release.wait(self.stuck_s)
         return super().predict_action_chunk(batch, **kwargs)
 
 
@@ -78,6 +79,7 @@ def test_close_from_another_thread_keeps_its_timeout_while_select_action_waits(s
 @pytest.mark.timeout(30)
 def test_a_signal_handler_that_closes_the_queue_gets_no_action_back(stuck, observation):
     """The handler returns normally (no KeyboardInterrupt): the interrupted select_action must raise."""
+    stuck.stuck_s = 5.0  # this test's SIGALRM replaces pytest-timeout's: no hang forever if it fails
     queue = AsyncChunkQueue(stuck, mode="fci", overlap=4)
     previous = signal.signal(signal.SIGALRM, lambda signum, frame: queue.close(timeout=0.1))
     start = time.perf_counter()

@@ -16,7 +16,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_ctvam.envs import record as record_module
-from lerobot_ctvam.envs.record import PROGRESS_FILE, RecordConfig, RecordError, record
+from lerobot_ctvam.envs.record import RecordConfig, record
 
 SIZE = 32
 REPO = "local/fetch_mt"
@@ -72,7 +72,7 @@ def test_a_crash_between_episodes_keeps_them_and_resume_records_the_rest(referen
         record(make_config(root, *ARGS))
     saved = LeRobotDataset(REPO, root=root)  # readable: the writer was finalised
     assert 1 <= saved.meta.total_episodes <= 3 and len(saved) == saved.meta.total_frames
-    assert json.loads((root / PROGRESS_FILE).read_text())["tasks"]["reach"]["kept"] >= 1
+    assert json.loads((root / record_module.PROGRESS_FILE).read_text())["tasks"]["reach"]["kept"] >= 1
     with pytest.raises(draccus.utils.ParsingError):  # a plain re-run still refuses the directory
         make_config(root, *ARGS)
 
@@ -84,9 +84,9 @@ def test_a_crash_between_episodes_keeps_them_and_resume_records_the_rest(referen
 
 
 def test_resume_refuses_other_settings_or_no_dataset(reference, tmp_path):
-    with pytest.raises(RecordError, match=r"other settings \(seed: recorded 3, now 4\)"):
+    with pytest.raises(record_module.RecordError, match=r"other settings \(seed: recorded 3, now 4\)"):
         record(make_config(reference, "--tasks=reach,push", "--episodes_per_task=2", "--seed=4", "--resume=true"))
-    with pytest.raises(RecordError, match="holds no dataset to resume"):
+    with pytest.raises(record_module.RecordError, match="holds no dataset to resume"):
         record(make_config(tmp_path / "empty", *ARGS, "--resume=true"))
     with pytest.raises(draccus.utils.ParsingError):
         make_config(reference, *ARGS, "--resume=true", "--overwrite=true")
@@ -127,10 +127,10 @@ def test_sigterm_leaves_a_readable_dataset_and_resume_completes_it(tmp_path):
     finally:
         if child.poll() is None:
             child.kill()
-    assert child.returncode == 128 + signal.SIGTERM, stderr[-3000:]
-    assert "stopped by SIGTERM" in stderr and "--resume=true" in stderr and "Traceback" not in stderr
     saved = LeRobotDataset(REPO, root=root)  # before: ArrowInvalid, Parquet magic bytes not found
     assert 2 <= saved.meta.total_episodes < 10 and len(saved) == saved.meta.total_frames
+    assert child.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    assert "stopped by SIGTERM" in stderr and "--resume=true" in stderr and "Traceback" not in stderr
     assert f"the {saved.meta.total_episodes} episodes saved so far" in stderr
 
     record(make_config(root, *PUSH, "--resume=true"))

@@ -148,8 +148,7 @@ def test_lerobot_s_trained_rtc_mode_selects_the_trained_join():
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"inference_delay": 8}, ValueError, r"inference_delay=8 is outside \[0, 8\)"),
-        ({"inference_delay": -1}, ValueError, r"inference_delay=-1 is outside"),
+        ({"inference_delay": -1}, ValueError, r"inference_delay must be >= 0"),
         ({"inference_delay": 2.5}, TypeError, "inference_delay must be an int"),
         ({"prev_chunk_left_over": [[0.0] * 4]}, TypeError, "prev_chunk_left_over must be a torch.Tensor"),
         ({"prev_chunk_left_over": torch.full((3, 4), float("nan"))}, ValueError, "prev_chunk_left_over contains NaN"),
@@ -162,6 +161,15 @@ def test_prefix_arguments_are_checked_by_name(kwargs, error, match):
     arguments = {"prev_chunk_left_over": torch.zeros(3, 4), "inference_delay": 1, **kwargs}
     with pytest.raises(error, match=match):
         policy.predict_action_chunk(observation, **arguments)
+
+
+def test_a_delay_past_the_chunk_is_warned_about_and_keeps_one_action():
+    policy = CTVAMPolicy(tiny_config())
+    observation = {k: v for k, v in tiny_batch(policy.config, batch_size=1).items() if k.startswith("observation.")}
+    leftover = torch.rand(8, 4) * 2 - 1
+    with pytest.warns(UserWarning, match="inference_delay=8 reaches the chunk of H = 8"):
+        chunk = policy.predict_action_chunk(observation, prev_chunk_left_over=leftover, inference_delay=8, inpainting="hard")
+    torch.testing.assert_close(chunk[0, :7], leftover[:7])
 
 
 def test_a_leftover_outside_the_action_range_is_warned_about():

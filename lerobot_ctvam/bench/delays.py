@@ -99,7 +99,7 @@ def bench_delays(args) -> str:
         f"`{args.robot_task}` at {args.fps} Hz, {args.episodes} finished episodes per cell from seed {args.seed}; "
         f"checkpoint `{Path(args.policy_path).name}`. d: the inference delay in actions, held by an added latency "
         "of (d - 1/2) periods. Held steps: periods without a command (ctvam-eval-async: its stall S over T). Action jump: the largest change of a "
-        "command over one step (max norm, normalised actions).",
+        "command over one step (max norm, commands in [-1, 1]).",
         "",
         "| runtime | join | d | success [95% CI] | held steps % | commands Hz | action jump mean/max |",
         "|---|---|---|---|---|---|---|",

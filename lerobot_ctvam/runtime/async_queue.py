@@ -20,10 +20,12 @@ Everything inside is in the policy's normalised action space (Y_ov must be); the
 unnormalises each action on its way out.
 """
 
+import atexit
 import math
 import queue
 import threading
 import time
+import weakref
 from collections import deque
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
@@ -49,13 +51,28 @@ class DaemonWorker:
     inference stuck in the worker kept a Ctrl-C'd process alive; a daemon thread is dropped at exit.
 
     `shutdown` is safe from a signal handler: it sets a flag and puts to a SimpleQueue (re-entrant), and
-    the worker thread itself cancels the calls it has not started."""
+    the worker thread itself cancels the calls it has not started.
+
+    At interpreter exit, a call still running gets EXIT_WAIT_S to finish: a daemon thread that comes back
+    into Python while the interpreter finalises is ended by pthread_exit, which aborts the process from
+    inside torch's C++ frames ("terminate called without an active exception"). One stuck longer is left."""
+
+    EXIT_WAIT_S = 2.0
+    _alive: "weakref.WeakSet[DaemonWorker]" = weakref.WeakSet()
 
     def __init__(self, name: str):
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self._stopped = False
+        self._running: Future | None = None
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
+        DaemonWorker._alive.add(self)
+
+    @classmethod
+    def _at_exit(cls) -> None:
+        running = [worker._running for worker in list(cls._alive) if worker._running is not None]
+        if running:
+            wait(running, timeout=cls.EXIT_WAIT_S)
 
     def submit(self, fn, *args) -> Future:
         if self._stopped:
@@ -77,12 +94,15 @@ class DaemonWorker:
                 continue
             if not future.set_running_or_notify_cancel():
                 continue
+            self._running = future
             try:
                 result = fn(*args)
             except BaseException as error:  # noqa: BLE001  (handed to the caller, as an executor does)
                 future.set_exception(error)
             else:
                 future.set_result(result)
+            finally:
+                self._running = None
         while True:  # calls submitted after the stop: cancelled, never run
             try:
                 call = self._calls.get_nowait()
@@ -90,6 +110,9 @@ class DaemonWorker:
                 return
             if call is not None:
                 call[0].cancel()
+
+
+atexit.register(DaemonWorker._at_exit)
 
 
 def chunk_length(policy: PreTrainedPolicy) -> int:

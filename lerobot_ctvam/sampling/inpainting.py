@@ -83,16 +83,22 @@ def rtc_guidance(processor: RTCProcessor, leftover: Tensor, inference_delay: int
 
 
 def checked_delay(inference_delay, chunk_size: int) -> int | None:
-    """``inference_delay`` as an int in [0, H), or a clear error naming it."""
+    """``inference_delay`` as an int in [0, H), or a clear error naming it. A delay of H or more (a turnaround
+    spike: LeRobot's engines estimate the delay from the last turnarounds) keeps H - 1 actions, with a warning."""
     if inference_delay is None:
         return None
     if isinstance(inference_delay, bool) or not isinstance(inference_delay, numbers.Integral):
         raise TypeError(f"inference_delay must be an int (actions), got {inference_delay!r}.")
-    if not 0 <= inference_delay < chunk_size:
-        raise ValueError(
-            f"inference_delay={inference_delay} is outside [0, {chunk_size}): the chunk of H = {chunk_size} actions "
-            "would have no action left after it. Train a longer --policy.chunk_size for this latency."
+    if inference_delay < 0:
+        raise ValueError(f"inference_delay must be >= 0 (actions), got {inference_delay}.")
+    if inference_delay >= chunk_size:
+        warnings.warn(
+            f"inference_delay={inference_delay} reaches the chunk of H = {chunk_size} actions: every action of the new "
+            f"chunk is already in the past; joining as for {chunk_size - 1}. Train a longer --policy.chunk_size for "
+            "this latency.",
+            stacklevel=3,
         )
+        return chunk_size - 1
     return int(inference_delay)
 
 
