@@ -5,15 +5,14 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
 
 import pytest
 import torch
-
 from conftest import tiny_batch, tiny_config
+
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.runtime.async_queue import AsyncChunkQueue
 
@@ -158,3 +157,39 @@ def test_a_process_with_a_stuck_inference_exits_on_sigint(how, returncode):
     assert code == returncode, stderr[-2000:]
     if how == "with_block":
         assert "KeyboardInterrupt" in stderr
+
+
+BUSY_CHILD = """
+import sys, threading, time
+sys.path.insert(0, {tests!r})
+import torch
+from conftest import tiny_batch, tiny_config
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.runtime.async_queue import AsyncChunkQueue
+
+class Busy(CTVAMPolicy):
+    def predict_action_chunk(self, batch, **kwargs):
+        end = time.perf_counter() + 1.0
+        while time.perf_counter() < end:  # torch ops: the GIL released and taken back each time
+            torch.randn(32, 32) @ torch.randn(32, 32)
+        return super().predict_action_chunk(batch, **kwargs)
+
+batch = tiny_batch(tiny_config(), batch_size=1)
+obs = {{k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}}
+queue = AsyncChunkQueue(Busy(tiny_config()), mode="fci", overlap=4)
+threading.Thread(target=lambda: queue.select_action(obs), daemon=True).start()
+time.sleep(0.3)
+queue.close(timeout=0)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_exiting_during_an_inference_does_not_abort_the_process():
+    """A daemon thread that re-enters Python while the interpreter finalises is pthread_exit-ed from
+    inside torch's C++ frames: std::terminate, exit status 134. The worker's exit hook lets it finish."""
+    result = subprocess.run(
+        [sys.executable, "-c", BUSY_CHILD.format(tests=str(TESTS))], capture_output=True, text=True, timeout=240,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert result.returncode == 0 and "terminate called" not in result.stderr, result.stderr[-2000:]

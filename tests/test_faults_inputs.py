@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from conftest import IMAGE, PRIMARY, STATE_DIM, TASKS, WRIST, tiny_batch, tiny_config
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file, save_file
 
-from conftest import IMAGE, PRIMARY, STATE_DIM, TASKS, WRIST, tiny_batch, tiny_config
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.processor_ctvam import TaskIdProcessorStep
 
@@ -137,7 +137,7 @@ def test_a_truncated_statistics_file_is_named(checkpoint):
 
 
 def test_a_state_of_another_size_names_the_key_and_both_sizes(loaded):
-    policy, pre = loaded
+    _, pre = loaded
     with pytest.raises(ValueError, match=r"'observation.state' has shape \(2, 7\): 7 values per frame, .*trained on 6"):
         pre(raw(state=torch.randn(2, STATE_DIM + 1)))
 

@@ -4,8 +4,9 @@ Each cell holds a policy's inference delay at d actions, whatever the CPU, by a 
 inside the policy call: ``--policy.simulated_latency_s=(d - 1/2) / fps`` makes every `predict_action_chunk`
 return (d - 1/2) control periods after it was called (the computation must fit in that), so LeRobot's
 RTC engine, which passes ``inference_delay = ceil(turnaround * fps)``, measures a delay of d. The simulated
-robot runs in real time (``--robot.real_time=true``): the actions it executes during an inference are
-the d the engine expects. Runtimes:
+robot runs in real time by default (``--robot.real_time=true``): the actions it executes during an
+inference are the d the engine expects, as long as the sim steps within a period (its held steps show
+when it does not). Runtimes:
 
 * ``rtc``: ``lerobot-rollout --robot.type=fetch_sim --inference.type=rtc`` (LeRobot's RTC engine, in-process);
 * ``sync``: the same with ``--inference.type=sync`` (each chunk whole, then wait: the reference);
@@ -37,7 +38,7 @@ def added_latency_s(delay: int, fps: int) -> float:
 
 def run_cell(args, runtime: str, join: str, delay: int, out: Path) -> dict:
     """One (runtime, join, delay) run on the simulated robot; its summary (episodes, successes, ...)."""
-    name = f"{args.robot_task}_{runtime}_{join}_d{delay}"
+    name = f"{args.robot_task}_{runtime}_{join}_d{delay}" + ("" if args.real_time else "_robot_time")
     results = out / f"{name}.json"
     if results.exists():  # resumable
         return cell_figures(json.loads(results.read_text())["summary"])
@@ -63,7 +64,8 @@ def run_cell(args, runtime: str, join: str, delay: int, out: Path) -> dict:
         [
             str(bin_dir / "lerobot-rollout"), "--robot.type=fetch_sim", f"--robot.task={args.robot_task}",
             f"--robot.seed={args.seed}", f"--robot.fps={args.fps}", f"--robot.image_size={args.image_size}",
-            "--robot.real_time=true", f"--robot.reset_pause_s={RESET_PAUSE_S}", f"--robot.results_path={results}",
+            f"--robot.real_time={str(args.real_time).lower()}", f"--robot.reset_pause_s={RESET_PAUSE_S}",
+            f"--robot.results_path={results}",
             f"--policy.path={args.policy_path}", f"--policy.simulated_latency_s={latency}",
             *([f"--policy.inpainting={join}"] if runtime == "rtc" else []),
             f"--inference.type={'sync' if runtime == 'sync' else 'rtc'}", f"--task={TASK_DESCRIPTIONS[args.robot_task]}",
@@ -129,5 +131,7 @@ def add_delays_args(sub) -> None:
     p.add_argument("--fps", type=int, default=25, help="the control rate (Fetch's is 25 Hz)")
     p.add_argument("--seed", type=int, default=1000, help="first episode's seed (beyond the recorded ones)")
     p.add_argument("--image_size", type=int, default=96, help="camera frames, as the policy was trained on")
+    p.add_argument("--robot.real_time", dest="real_time", type=lambda v: v.lower() == "true", default=True,
+                   help="fetch_sim's real_time: false leaves the sim's own stepping out of robot time (for a CPU whose sim step nears a period)")
     p.add_argument("--output_dir", default="outputs/bench", help="runs go to OUTPUT_DIR/delays")
 

@@ -189,7 +189,7 @@ def read_progress(cfg: "RecordConfig") -> dict[str, dict[str, int]]:
         raise RecordError(f"--resume=true: {root} was recorded with other settings ({changes}). Resume with the same flags.")
     try:
         episodes = LeRobotDatasetMetadata(cfg.repo_id, root=root).episodes
-    except Exception as error:  # noqa: BLE001  (pyarrow's, LeRobot's: a file without its footer)
+    except Exception as error:  # pyarrow's, LeRobot's: a file without its footer
         raise RecordError(
             f"--resume=true: the dataset in {root} cannot be read ({type(error).__name__}: {error}); a recording "
             "killed without the chance to finalise (SIGKILL, power loss) leaves its open files unreadable."

@@ -29,6 +29,7 @@ import weakref
 from collections import deque
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -58,7 +59,7 @@ class DaemonWorker:
     inside torch's C++ frames ("terminate called without an active exception"). One stuck longer is left."""
 
     EXIT_WAIT_S = 2.0
-    _alive: "weakref.WeakSet[DaemonWorker]" = weakref.WeakSet()
+    _alive: ClassVar["weakref.WeakSet[DaemonWorker]"] = weakref.WeakSet()
 
     def __init__(self, name: str):
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
