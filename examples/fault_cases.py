@@ -9,7 +9,9 @@ the table as this script printed it. Takes a few minutes (most of it starting su
 """
 
 import argparse
+import contextlib
 import json
+import logging
 import os
 import shutil
 import signal
@@ -350,39 +352,34 @@ def input_cases(policy: CTVAMPolicy, pre) -> None:
     stats = "policy_preprocessor_step_5_normalizer_processor.safetensors"
     case("truncated statistics", f"{stats} cut to 100 bytes", load(lambda p: truncate(p, stats), "truncated"))
 
-    def far_state() -> str:
-        import logging
-
+    @contextlib.contextmanager
+    def policy_log():
+        """The policy's log messages while the block runs."""
         seen = []
         handler = logging.Handler()
         handler.emit = lambda record: seen.append(record.getMessage())
         logger = logging.getLogger("lerobot_ctvam.modeling_ctvam")
         logger.addHandler(handler)
         try:
+            yield seen
+        finally:
+            logger.removeHandler(handler)
+
+    def far_state() -> str:
+        with policy_log() as seen:
             policy.reset()
             state = torch.randn(1, STATE_DIM)
             for _ in range(10):
                 policy.select_action(pre(observation(state=state * 1000)))
-        finally:
-            logger.removeHandler(handler)
         return f"documented behaviour: {len(seen)} warning in 10 steps: \"{first_line(seen[0])[:110]}...\""
 
     case("state 1000x off", "the state times 1000, 10 steps", far_state)
 
     def batch_change() -> str:
-        import logging
-
-        seen = []
-        handler = logging.Handler()
-        handler.emit = lambda record: seen.append(record.getMessage())
-        logger = logging.getLogger("lerobot_ctvam.modeling_ctvam")
-        logger.addHandler(handler)
-        try:
+        with policy_log() as seen:
             policy.reset()
             policy.select_action(pre(observation(1)))
             shape = tuple(policy.select_action(pre(observation(2))).shape)
-        finally:
-            logger.removeHandler(handler)
         return f"documented behaviour: an action of shape {shape}, warning \"{first_line(seen[0])[:80]}...\""
 
     case("batch size changes without reset()", "batch 1, then batch 2", batch_change)
