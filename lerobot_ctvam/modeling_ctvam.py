@@ -419,6 +419,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         prev_chunk_left_over: Tensor | None = None,
         execution_horizon: int | None = None,
         inpainting: Inpainting | None = None,
+        pinned: int | None = None,
         **kwargs,
     ) -> Tensor:
         """(B, H, d_a) normalised chunk from the current observation (history kept across calls).
@@ -429,10 +430,13 @@ class CTVAMPolicy(PreTrainedPolicy):
             `config.inpainting`). LeRobot's engines (lerobot-rollout's RTC engine, lerobot-policy-server)
             pass T = their RTC execution horizon, a short leftover padded with its last action; rows past H
             are dropped.
-        inference_delay: d, the actions that will execute while this chunk is computed, an int in [0, H):
-            the clean prefix of "trained", the leading actions FCI and hard inpainting fix (at least 1),
-            RTC's frozen prefix (default: the whole leftover).
+        inference_delay: d, LeRobot's ceil(turnaround * fps), an int in [0, H): d - 1 or d actions execute
+            while this chunk is computed. The joins fix those sure to run, d - 1 (1 at d = 1): the clean
+            prefix of "trained", the leading actions FCI and hard inpainting fix (at least 1); RTC freezes d
+            (default: the whole leftover).
         execution_horizon: RTC's guidance horizon (default `config.rtc_config.execution_horizon`).
+        pinned: the leftover actions that execute while this chunk is computed, for a caller that knows
+            the count (`AsyncChunkQueue`: all of its K_ov); None: from `inference_delay` as above.
         """
         called = time.perf_counter()
         self.eval()
@@ -442,7 +446,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         noise = noise.to(stacked[OBS_STATE].device)
         join = join_for(
             inpainting or self._engine_join(), prev_chunk_left_over, noise, inference_delay, execution_horizon,
-            self.rtc_processor, self.config.rtc_training_max_delay,
+            self.rtc_processor, self.config.rtc_training_max_delay, pinned,
         )
         chunk = self._sample(stacked, noise, join)
         time.sleep(max(0.0, called + self.config.simulated_latency_s - time.perf_counter()))

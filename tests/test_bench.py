@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import subprocess
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -15,10 +16,13 @@ from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_ctvam.bench import learning_curve, publish
+from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, Budget, step_seconds, table, training_dataset
+from lerobot_ctvam.bench.delays import served_checkpoint
 from lerobot_ctvam.bench.latency import bf16_emulated
 from lerobot_ctvam.bench.plots import plot_latency, plot_success
 from lerobot_ctvam.envs.record import RecordConfig, record
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 
 @pytest.mark.parametrize("entry", [*POLICIES.values(), *ABLATIONS.values()], ids=lambda e: e.label)
@@ -133,3 +137,34 @@ def test_learning_curve_reads_checkpoints_in_step_order_and_times_them_from_the_
     assert (tmp_path / "curve" / "learning_curve.png").stat().st_size > 0
     with pytest.raises(ValueError, match="No timestamped line"):
         learning_curve.training_start(tmp_path / "curve" / "step_001500" / "eval_async_info.json")
+
+
+def test_the_served_checkpoint_overrides_its_config_and_links_the_rest(tmp_path):
+    source = write_fetch_checkpoint(tmp_path / "ckpt", task="push")
+    copy = served_checkpoint(source, tmp_path / "served", inpainting="none", simulated_latency_s=0.15)
+    config = json.loads((copy / "config.json").read_text())
+    assert (config["inpainting"], config["simulated_latency_s"]) == ("none", 0.15)
+    assert json.loads((source / "config.json").read_text())["inpainting"] != "none"  # the original untouched
+    linked = {p.name for p in copy.iterdir() if p.is_symlink()}
+    assert linked == {p.name for p in source.iterdir()} - {"config.json"}
+    policy = CTVAMPolicy.from_pretrained(copy)  # loads as lerobot-policy-server loads it
+    assert policy.config.inpainting == "none" and policy.config.simulated_latency_s == 0.15
+
+
+@pytest.mark.slow
+def test_the_delay_sweep_runs_the_rtc_engine_and_the_policy_server(tmp_path):
+    """`ctvam-bench delays` end to end on a tiny checkpoint: one short cell per runtime, its table and plot."""
+    checkpoint = write_fetch_checkpoint(tmp_path / "ckpt", task="push")
+    run = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("ctvam-bench")), "delays", f"--policy.path={checkpoint}", "--tasks", "push",
+            "--delays", "1", "--joins", "fci", "--runtimes", "rtc", "server", "--episodes", "1", "--image_size", "32",
+            "--fps", "5", f"--output_dir={tmp_path / 'bench'}",  # 200 ms periods: a slow CI host stays under H
+        ],
+        capture_output=True, text=True, timeout=400, env={**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    points = json.loads((tmp_path / "bench" / "delays" / "delays.json").read_text())
+    assert [(p["runtime"], p["delay"]) for p in points] == [("rtc", 1), ("server", 1)]
+    assert all(p["episodes"] >= 1 for p in points), points
+    assert (tmp_path / "bench" / "delays" / "img" / "delays_push.png").stat().st_size > 0

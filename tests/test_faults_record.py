@@ -56,6 +56,7 @@ def reference(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_a_crash_between_episodes_keeps_them_and_resume_records_the_rest(reference, tmp_path, monkeypatch):
     root = tmp_path / "crashed"
     run = record_module.run_expert_episode
@@ -83,6 +84,7 @@ def test_a_crash_between_episodes_keeps_them_and_resume_records_the_rest(referen
     assert_same_episodes(reference, root)
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_resume_refuses_other_settings_or_no_dataset(reference, tmp_path):
     with pytest.raises(record_module.RecordError, match=r"other settings \(seed: recorded 3, now 4\)"):
         record(make_config(reference, "--tasks=reach,push", "--episodes_per_task=2", "--seed=4", "--resume=true"))

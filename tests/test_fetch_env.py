@@ -39,6 +39,7 @@ def test_fetch_is_registered_with_lerobot_features():
     assert features[ACTION].shape == (4,)
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_multi_task_vector_envs_speak_lerobot():
     """LeRobot's make_env builds one vector env per task from FetchEnvConfig.sim_settings, with its own keys."""
     envs = make_env(small_config(task="reach,push"), n_envs=2, use_async_envs=False)
@@ -137,6 +138,7 @@ def test_bad_env_arguments_raise_value_error():
         FetchEnv("reach", observation_height=0)
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 @pytest.mark.parametrize("task", ["reach", "push", "pick_and_place"])
 def test_expert_solves_a_few_seeds(task):
     env = FetchEnv(task, 8, 8, 8, 8)
@@ -209,6 +211,7 @@ def test_reset_never_starts_solved_and_a_seed_still_names_one_start():
         env.close()
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_dart_noise_moves_the_episode_but_labels_stay_the_experts():
     env = FetchEnv("push", 8, 8, 8, 8)
     try:
@@ -225,6 +228,7 @@ def test_dart_noise_moves_the_episode_but_labels_stay_the_experts():
         np.testing.assert_array_equal(action, expert(state))
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_position_noise_blurs_what_the_expert_sees_not_the_recorded_state():
     env = FetchEnv("push", 8, 8, 8, 8)
     try:

@@ -23,6 +23,6 @@ def test_a_checkpoint_of_commit_c8c6528_loads_and_samples_the_same_chunks():
     policy.reset()
     joined = policy.predict_action_chunk(
         pre({**observation, "task": [TASK]}), noise=reference["noise"], inference_delay=2,
-        prev_chunk_left_over=reference["leftover"], inpainting="fci",
+        prev_chunk_left_over=reference["leftover"], inpainting="fci", pinned=2,  # as that code pinned delay 2
     )  # fmt: skip
     torch.testing.assert_close(joined, reference["chunk_fci_delay2"], rtol=1e-5, atol=1e-5)

@@ -120,6 +120,7 @@ def test_freezing_a_random_backbone_is_refused():
         tiny_config(freeze_backbone=True)
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_training_reduces_the_loss_on_a_fixed_batch():
     torch.manual_seed(0)
     policy = CTVAMPolicy(tiny_config())
@@ -205,6 +206,7 @@ def aux_config(**overrides):
     return config
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_perception_head_learns_its_target_and_runs_without_it():
     torch.manual_seed(0)
     policy = CTVAMPolicy(aux_config())

@@ -12,12 +12,13 @@ from lerobot.transport import ZenohConfig
 from lerobot.utils.constants import ACTION
 
 from conftest import tiny_batch, tiny_config, write_fetch_checkpoint
+from lerobot_ctvam.envs.fetch_sim import observation_features
 from lerobot_ctvam.envs.fetch_spec import CAMERAS, TASK_DESCRIPTIONS
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.nn import model as model_module
 from lerobot_ctvam.sampling.flow import euler_sample, with_clean_prefix
 from test_serve import ACTION as SERVED_ACTION
-from test_serve import FPS, SEMANTICS, fetch_features
+from test_serve import FPS, SEMANTICS
 
 
 def test_the_prefix_is_clean_at_flow_time_one_and_out_of_the_loss(monkeypatch):
@@ -163,13 +164,14 @@ def test_prefix_arguments_are_checked_by_name(kwargs, error, match):
         policy.predict_action_chunk(observation, **arguments)
 
 
-def test_a_delay_past_the_chunk_is_warned_about_and_keeps_one_action():
+def test_a_delay_past_the_chunk_is_warned_about_and_joins_as_h_minus_one():
     policy = CTVAMPolicy(tiny_config())
     observation = {k: v for k, v in tiny_batch(policy.config, batch_size=1).items() if k.startswith("observation.")}
     leftover = torch.rand(8, 4) * 2 - 1
     with pytest.warns(UserWarning, match="inference_delay=8 reaches the chunk of H = 8"):
         chunk = policy.predict_action_chunk(observation, prev_chunk_left_over=leftover, inference_delay=8, inpainting="hard")
-    torch.testing.assert_close(chunk[0, :7], leftover[:7])
+    torch.testing.assert_close(chunk[0, :6], leftover[:6])  # a delay of 7: the 6 actions sure to run
+    assert not torch.allclose(chunk[0, 6], leftover[6])
 
 
 def test_a_leftover_outside_the_action_range_is_warned_about():
@@ -185,7 +187,7 @@ def trained_server_config(checkpoint) -> ServerConfig:
         execution=ExecutionConfig(
             supported_modes=["chunk", "rtc_trained"], action_fps=FPS, rtc=RTCConfig(execution_horizon=4, mode="trained")
         ),
-        zenoh=ZenohConfig(listen_endpoints=["tcp/127.0.0.1:7447"]), features=fetch_features(), action_feature=SERVED_ACTION,
+        zenoh=ZenohConfig(listen_endpoints=["tcp/127.0.0.1:7447"]), features=observation_features(32), action_feature=SERVED_ACTION,
     )  # fmt: skip
 
 
@@ -199,6 +201,7 @@ def test_the_policy_server_serves_the_trained_mode_with_the_prefix_kept(tmp_path
     observation = ObservationSnapshot(features, 0.0, TASK_DESCRIPTIONS["push"], observation_id="obs")
     leftover = torch.rand(4, 4) * 2 - 1
     chunk = runner.predict(observation, mode=ExecutionMode.RTC_TRAINED, inference_delay=3, model_continuation=leftover)
-    torch.testing.assert_close(chunk.model_actions[:3], leftover[:3])  # the executed prefix, exactly
+    torch.testing.assert_close(chunk.model_actions[:2], leftover[:2])  # the prefix sure to run at a delay of 3, exactly
+    assert not torch.allclose(chunk.model_actions[2], leftover[2])
     with pytest.raises(ValueError, match="rtc_training_max_delay"):  # a checkpoint not trained for it is refused
         load_deployment(trained_server_config(write_fetch_checkpoint(tmp_path / "u", task="push")))

@@ -62,6 +62,7 @@ def test_dataset_loads_with_both_views_state_action_and_tasks(recorded):
     assert frame["task"] == TASKS["pick_and_place"].description
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_recorded_frames_match_the_live_env(recorded):
     """Replay episode 0 (push, first seed) in a live env: the same state, block and goal, and images."""
     cfg, root = recorded
@@ -116,6 +117,7 @@ def test_same_seed_gives_the_same_dataset(recorded, tmp_path):
         np.testing.assert_array_equal(episode_arrays(first, key), episode_arrays(second, key))
 
 
+@pytest.mark.slow  # seconds: kept out of the fast loop
 def test_video_option_stores_the_cameras_as_video(tmp_path):
     root = tmp_path / "video"
     record(make_config(root, "--tasks=reach", "--episodes_per_task=1", "--video=true"))

@@ -69,17 +69,23 @@ def test_lerobot_rtc_engine_accepts_the_policy(policy):
 
 
 @pytest.mark.parametrize("inpainting", ["fci", "hard"])
-def test_the_chunk_starts_with_the_actions_executed_during_inference(inpainting, observation):
+def test_the_chunk_starts_with_the_actions_sure_to_run_during_inference(inpainting, observation):
+    """LeRobot's engines pass d = ceil(L * fps), so d - 1 or d actions run while the chunk is computed. Only
+    the d - 1 sure to run are fixed: one fixed that does not run is executed from the new chunk, and the next
+    chunk, requested at once, fixes the old plan again (docs/deploy.md, "Why FCI stalled at a delay of 2")."""
     policy = CTVAMPolicy(tiny_config(inpainting=inpainting))
     prev = leftover(real=6)
-    out = lerobot_chunk(policy, observation, prev, delay=2)
+    out = lerobot_chunk(policy, observation, prev, delay=3)
     assert torch.equal(out[:2], prev[:2])  # exact: these actions run while the chunk is computed
     assert not torch.allclose(out[2], prev[2], atol=1e-3)  # the rest is the new plan
+    out = lerobot_chunk(policy, observation, prev, delay=2)
+    assert torch.equal(out[:1], prev[:1]) and not torch.allclose(out[1], prev[1], atol=1e-3)
     # A short leftover, padded by LeRobot up to its horizon of 10, past the chunk of 8.
     prev = leftover(real=3)
-    assert torch.equal(lerobot_chunk(policy, observation, prev, delay=2)[:2], prev[:2])
-    # Delay 0 (the policy server's warm-up call with a leftover) still joins at one action.
-    assert torch.equal(lerobot_chunk(policy, observation, prev, delay=0)[:1], prev[:1])
+    assert torch.equal(lerobot_chunk(policy, observation, prev, delay=3)[:2], prev[:2])
+    # Delays 1 and 0 (the policy server's warm-up call with a leftover) still join at one action.
+    for delay in (1, 0):
+        assert torch.equal(lerobot_chunk(policy, observation, prev, delay=delay)[:1], prev[:1])
 
 
 def test_rtc_guidance_takes_the_engine_s_horizon_past_the_chunk(observation):

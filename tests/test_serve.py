@@ -20,7 +20,8 @@ from lerobot.remote_inference import ExecutionConfig, ModelConfig, ProtocolError
 from lerobot.transport import ZenohConfig
 
 from conftest import write_fetch_checkpoint
-from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES
+from lerobot_ctvam.envs.fetch_sim import ACTION_FEATURE as ACTION
+from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES, SEMANTICS, observation_features
 from lerobot_ctvam.envs.fetch_spec import CAMERAS
 
 pytestmark = pytest.mark.slow  # lerobot-policy-server and lerobot-rollout processes
@@ -29,19 +30,8 @@ BIN = Path(sys.executable).parent
 IMAGE = 32
 FPS = 25
 TASK = "push the block to the red target"
-SEMANTICS = "fetch_sim-delta-v1"
 DEPLOYMENT = "ctvam_push"
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
-
-
-def fetch_features(image: int = IMAGE, state_dim: int = len(ROBOT_STATE_NAMES)) -> list[FeatureSpec]:
-    """What fetch_sim gives, as the server must declare it: the state with its names, then the cameras."""
-    state = FeatureSpec("observation.state", (state_dim,), "float32", names=ROBOT_STATE_NAMES[:state_dim], semantics=SEMANTICS)
-    cameras = [FeatureSpec(f"observation.images.{v}", (image, image, 3), "uint8", "rgb", semantics=SEMANTICS) for v in CAMERAS]
-    return [state, *cameras]
-
-
-ACTION = FeatureSpec("action", (len(ROBOT_ACTION_NAMES),), "float32", names=ROBOT_ACTION_NAMES, semantics=SEMANTICS)
 
 
 def server_config(checkpoint: Path, features: list[FeatureSpec]) -> ServerConfig:
@@ -87,7 +77,7 @@ def server(checkpoint, tmp_path_factory):
         f"--semantics={SEMANTICS}", f"--zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]",
         "--execution.supported_modes=[chunk,rtc_guided]", f"--execution.action_fps={FPS}",
         "--execution.rtc.execution_horizon=8",
-        f"--features={json.dumps([asdict(f) for f in fetch_features()])}", f"--action_feature={json.dumps(asdict(ACTION))}",
+        f"--features={json.dumps([asdict(f) for f in observation_features(IMAGE)])}", f"--action_feature={json.dumps(asdict(ACTION))}",
     ]  # fmt: skip
     log = tmp_path_factory.mktemp("server") / "server.log"
     with log.open("w") as out:
@@ -134,12 +124,13 @@ def request(leftover: torch.Tensor | None, delay: int, sequence: int) -> ChunkRe
 def test_fci_joins_the_chunk_the_server_sends_to_the_client_s_leftover(server):
     client = RemoteClient.connect(client_config(server.endpoint))
     try:
-        admit(client, fetch_features())
+        admit(client, observation_features(IMAGE))
         first = client.infer(request(None, delay=0, sequence=1))
         assert first.model_actions.shape == (8, len(ROBOT_ACTION_NAMES))
         leftover = first.model_actions[3:]  # normalised: what the client still holds after 3 actions
-        second = client.infer(request(leftover, delay=2, sequence=2))
-        # FCI inside LeRobot's server: the 2 actions executed during inference are the client's own, exactly.
+        second = client.infer(request(leftover, delay=3, sequence=2))
+        # FCI inside LeRobot's server: the 2 actions sure to run during inference (delay 3 = ceil(L * fps)) are
+        # the client's own, exactly.
         assert torch.equal(second.model_actions[:2], leftover[:2])
         assert not torch.allclose(second.model_actions[2], leftover[2], atol=1e-3)  # then it replans
     finally:
@@ -150,16 +141,16 @@ def test_fci_joins_the_chunk_the_server_sends_to_the_client_s_leftover(server):
 def test_bad_deployments_and_requests_get_clear_errors_and_the_server_keeps_serving(server, checkpoint):
     # The deployment is checked against the checkpoint before serving (CT-VAM's validate_chunk_input_features).
     side = FeatureSpec("observation.images.side", (IMAGE, IMAGE, 3), "uint8", "rgb", semantics=SEMANTICS)
-    bad = [*fetch_features(state_dim=7)[:2], side]  # state of 7, no gripper camera, an unknown camera
+    bad = [*observation_features(IMAGE, state_dim=7)[:2], side]  # state of 7, no gripper camera, an unknown camera
     with pytest.raises(ValueError, match=r"missing \['observation.images.gripper'\]") as error:
         load_deployment(server_config(checkpoint, bad))
     assert "observation.images.side" in str(error.value) and "(7,)" in str(error.value) and "(10,)" in str(error.value)
     # Any camera resolution is served: the preprocessor resizes it.
-    load_deployment(server_config(checkpoint, fetch_features(image=48)))
+    load_deployment(server_config(checkpoint, observation_features(48)))
     # A robot that does not give what the deployment declares is refused at admission, naming the field.
     for features, semantics, expected in [
-        (fetch_features(image=48), SEMANTICS, "'observation.images.external' field 'shape'"),
-        (fetch_features(), "so101-position-v1", "Semantic convention differs"),
+        (observation_features(48), SEMANTICS, "'observation.images.external' field 'shape'"),
+        (observation_features(IMAGE), "so101-position-v1", "Semantic convention differs"),
     ]:
         client = RemoteClient.connect(client_config(server.endpoint))
         try:
@@ -169,7 +160,7 @@ def test_bad_deployments_and_requests_get_clear_errors_and_the_server_keeps_serv
             client.close()
     client = RemoteClient.connect(client_config(server.endpoint))  # the same server still serves a correct client
     try:
-        admit(client, fetch_features())
+        admit(client, observation_features(IMAGE))
         assert client.infer(request(None, delay=0, sequence=1)).canonical_actions.shape == (8, 4)
     finally:
         client.close()

@@ -5,7 +5,6 @@
     ctvam-bench success --dataset.root=DIR    # Fetch success at an equal budget: CT-VAM, diffusion, ACT
     ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
     ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
-    ctvam-bench rollout --policy.path=DIR   # lerobot-rollout on the simulated robot: sync vs RTC engine modes
     ctvam-bench delays --policy.path=DIR    # success against the inference delay, per join and runtime
     ctvam-bench perception --policy.path=DIR --dataset.root=DIR  # the perception head's error per target dimension
 
@@ -27,7 +26,6 @@ from tqdm import tqdm
 from lerobot_ctvam.bench import budget as bench_budget
 from lerobot_ctvam.bench import delays
 from lerobot_ctvam.bench import learning_curve, perception
-from lerobot_ctvam.bench import rollout as bench_rollout
 from lerobot_ctvam.bench.latency import bench_latency, bench_train_throughput
 from lerobot_ctvam.bench.plots import plot_success
 from lerobot_ctvam.bench.publish import publish
@@ -103,9 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     perc.add_argument("--unit", default="cm", help="the unit the table prints in")
     perc.add_argument("--unit_scale", type=float, default=100.0, help="dataset units to --unit (ctvam-record stores metres)")
     perc.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/perception/table.md")
-    bench_rollout.add_rollout_args(sub)
     delays.add_delays_args(sub)
-    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["rollout"], sub.choices["delays"], perc):
+    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["delays"], perc):
         add_docs_arg(p)
     return parser
 
@@ -123,8 +120,6 @@ def main() -> None:
         table = bench_latency(args.repeats, out / "img")
     elif args.bench == "train-throughput":
         table = bench_train_throughput(args.batch_size, args.repeats)
-    elif args.bench == "rollout":
-        table = bench_rollout.bench_rollout(args)
     elif args.bench == "delays":
         table = delays.bench_delays(args)
     elif args.bench == "perception":

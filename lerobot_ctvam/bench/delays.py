@@ -3,13 +3,16 @@
 Each cell holds a policy's inference delay at d actions, whatever the CPU, by a controlled added latency
 inside the policy call: ``--policy.simulated_latency_s=(d - 1/2) / fps`` makes every `predict_action_chunk`
 return (d - 1/2) control periods after it was called (the computation must fit in that), so LeRobot's
-RTC engine, which passes ``inference_delay = ceil(turnaround * fps)``, measures a delay of d. The simulated
-robot runs in real time by default (``--robot.real_time=true``): the actions it executes during an
-inference are the d the engine expects, as long as the sim steps within a period (its held steps show
-when it does not). Runtimes:
+engines, which pass ``inference_delay = ceil(turnaround * fps)``, measure a delay of d. The simulated robot
+runs in real time: the actions it executes during an inference are those of the wall clock. The default
+rate is 10 Hz, so that the sim's own step (tens of ms with the CPU renderer) fits in a period; a delay in
+actions means the same at any rate, since the sim advances one step per action. Runtimes:
 
-* ``rtc``: ``lerobot-rollout --robot.type=fetch_sim --inference.type=rtc`` (LeRobot's RTC engine, in-process);
-* ``sync``: the same with ``--inference.type=sync`` (each chunk whole, then wait: the reference);
+* ``rtc``: ``lerobot-rollout --robot.type=fetch_sim --inference.type=rtc`` (LeRobot's RTC engine, in-process,
+  its default ``--inference.queue_threshold``);
+* ``server``: ``lerobot-policy-server`` in ``rtc_guided`` and ``lerobot-rollout --inference.type=remote`` as
+  its client, the client refilling at the actions LeRobot's default 0.5 s holds at 25 Hz;
+* ``sync``: ``lerobot-rollout --inference.type=sync`` (each chunk whole, then wait: the reference);
 * ``eval_async``: ``ctvam-eval-async`` with the same added latency and K_ov = d.
 
 Every run goes on until ``--episodes`` episodes have finished (solved starts are drawn again); its table
@@ -18,62 +21,129 @@ stall), commands per second and the action jump (the largest change of a command
 """
 
 import json
+import os
+import signal
+import socket
+import subprocess
 import sys
+import time
+from dataclasses import asdict
 from pathlib import Path
 
 from tqdm import tqdm
 
 from lerobot_ctvam.bench.budget import run_logged
 from lerobot_ctvam.bench.plots import plot_success_against_delay
+from lerobot_ctvam.envs.fetch_sim import ACTION_FEATURE, SEMANTICS, observation_features
 from lerobot_ctvam.envs.fetch_spec import EPISODE_LENGTH, TASK_DESCRIPTIONS
 from lerobot_ctvam.stats import format_success
 
-RUNTIMES = ("rtc", "sync", "eval_async")
+RUNTIMES = ("rtc", "server", "sync", "eval_async")
 RESET_PAUSE_S = 0.5
+DEFAULT_REFILL_ACTIONS = 0.5 * 25  # lerobot-rollout --inference.type=remote refills at 0.5 s: 12.5 actions at 25 Hz
+SERVER_READY_S = 180
+BIN = Path(sys.executable).parent
 
 
 def added_latency_s(delay: int, fps: int) -> float:
     return (delay - 0.5) / fps
 
 
-def run_cell(args, runtime: str, join: str, delay: int, out: Path) -> dict:
-    """One (runtime, join, delay) run on the simulated robot; its summary (episodes, successes, ...)."""
-    name = f"{args.robot_task}_{runtime}_{join}_d{delay}" + ("" if args.real_time else "_robot_time")
+def fetch_sim_rollout(args, task: str, seed_results: Path, duration_s: float, *options: str) -> list[str]:
+    """`lerobot-rollout` on the simulated robot in real time, episodes one after another from --seed."""
+    return [
+        str(BIN / "lerobot-rollout"), "--robot.type=fetch_sim", f"--robot.task={task}", f"--robot.seed={args.seed}",
+        f"--robot.fps={args.fps}", f"--robot.image_size={args.image_size}", "--robot.real_time=true",
+        f"--robot.reset_pause_s={RESET_PAUSE_S}", f"--robot.results_path={seed_results}", *options,
+        f"--task={TASK_DESCRIPTIONS[task]}", f"--fps={args.fps}", f"--duration={duration_s:.0f}",
+        "--return_to_initial_position=false", "--play_sounds=false",
+    ]  # fmt: skip
+
+
+def served_checkpoint(policy_path: Path, out: Path, **overrides) -> Path:
+    """A copy of the checkpoint whose config sets ``overrides`` (lerobot-policy-server takes no --policy.*
+    flags): config.json rewritten, every other file linked."""
+    out.mkdir(parents=True, exist_ok=True)
+    for item in policy_path.iterdir():
+        if item.name != "config.json" and not (out / item.name).exists():
+            (out / item.name).symlink_to(item.resolve())
+    config = json.loads((policy_path / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**config, **overrides}, indent=2))
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_served(args, task: str, checkpoint: Path, client: list[str], log: Path) -> None:
+    """lerobot-policy-server serving ``checkpoint`` to ``client`` (a remote lerobot-rollout), then stopped."""
+    port, horizon = free_port(), json.loads((checkpoint / "config.json").read_text())["chunk_size"]
+    server = [
+        str(BIN / "lerobot-policy-server"), "--deployment=ctvam_bench", f"--model.repo_or_path={checkpoint}",
+        "--model.device=cpu", f"--semantics={SEMANTICS}", f"--zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]",
+        "--execution.supported_modes=[chunk,rtc_guided]", f"--execution.action_fps={args.fps}",
+        f"--execution.rtc.execution_horizon={horizon}",
+        f"--features={json.dumps([asdict(f) for f in observation_features(args.image_size)])}",
+        f"--action_feature={json.dumps(asdict(ACTION_FEATURE))}",
+    ]  # fmt: skip
+    server_log = log.with_suffix(".server.log")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with server_log.open("w") as out:
+        process = subprocess.Popen(server, stdout=out, stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.monotonic() + SERVER_READY_S
+        while "Policy server ready" not in server_log.read_text():
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"lerobot-policy-server did not start; its log: {server_log}")
+            time.sleep(0.5)
+        remote = [
+            "--inference.type=remote", f"--inference.endpoint=tcp/127.0.0.1:{port}", "--inference.deployment=ctvam_bench",
+            f"--inference.semantics={SEMANTICS}", "--inference.mode=rtc_guided",
+            f"--inference.refill_seconds={DEFAULT_REFILL_ACTIONS / args.fps}",
+        ]  # fmt: skip
+        run_logged([*client, *remote], log)
+    finally:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+
+
+def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) -> dict:
+    """One (task, runtime, join, delay) run on the simulated robot; its summary (episodes, successes, ...)."""
+    name = f"{task}_{runtime}_{join}_d{delay}"
     results = out / f"{name}.json"
     if results.exists():  # resumable
         return cell_figures(json.loads(results.read_text())["summary"])
     latency = added_latency_s(delay, args.fps)
-    bin_dir = Path(sys.executable).parent
     if runtime == "eval_async":
         eval_dir = out / name
         run_logged(
             [
-                str(bin_dir / "ctvam-eval-async"), f"--policy.path={args.policy_path}",
-                f"--policy.simulated_latency_s={latency}", "--env.type=fetch", f"--env.task={args.robot_task}",
+                str(BIN / "ctvam-eval-async"), f"--policy.path={args.policy_path}",
+                f"--policy.simulated_latency_s={latency}", "--env.type=fetch", f"--env.task={task}",
                 f"--eval.n_episodes={args.episodes}", "--eval.batch_size=1", f"--modes=[{'async' if join == 'none' else join}]",
                 f"--control_period_s={1 / args.fps}", f"--overlap={delay}", f"--seed={args.seed}", f"--output_dir={eval_dir}",
             ],
             out / f"{name}.log",
         )  # fmt: skip
-        (row,) = json.loads((eval_dir / "eval_async_info.json").read_text())["results"][args.robot_task].values()
+        (row,) = json.loads((eval_dir / "eval_async_info.json").read_text())["results"][task].values()
         results.write_text(json.dumps({"summary": row}, indent=2))
         return cell_figures(row)
     # Episodes of up to EPISODE_LENGTH periods, the reset pause between them, and the warm-up beside.
     duration = args.episodes * (EPISODE_LENGTH / args.fps + RESET_PAUSE_S) * 1.15 + 10
-    run_logged(
-        [
-            str(bin_dir / "lerobot-rollout"), "--robot.type=fetch_sim", f"--robot.task={args.robot_task}",
-            f"--robot.seed={args.seed}", f"--robot.fps={args.fps}", f"--robot.image_size={args.image_size}",
-            f"--robot.real_time={str(args.real_time).lower()}", f"--robot.reset_pause_s={RESET_PAUSE_S}",
-            f"--robot.results_path={results}",
-            f"--policy.path={args.policy_path}", f"--policy.simulated_latency_s={latency}",
-            *([f"--policy.inpainting={join}"] if runtime == "rtc" else []),
-            f"--inference.type={'sync' if runtime == 'sync' else 'rtc'}", f"--task={TASK_DESCRIPTIONS[args.robot_task]}",
-            f"--fps={args.fps}", f"--duration={duration:.0f}", "--device=cpu", "--return_to_initial_position=false",
-            "--play_sounds=false",
-        ],
-        out / f"{name}.log",
-    )  # fmt: skip
+    if runtime == "server":
+        checkpoint = served_checkpoint(Path(args.policy_path), out / f"{name}_checkpoint", inpainting=join, simulated_latency_s=latency)
+        run_served(args, task, checkpoint, fetch_sim_rollout(args, task, results, duration), out / f"{name}.log")
+    else:
+        policy = [f"--policy.path={args.policy_path}", f"--policy.simulated_latency_s={latency}", "--device=cpu"]
+        if runtime == "rtc":
+            policy.append(f"--policy.inpainting={join}")
+        run_logged(fetch_sim_rollout(args, task, results, duration, *policy, f"--inference.type={runtime}"), out / f"{name}.log")
     return cell_figures(json.loads(results.read_text())["summary"])
 
 
@@ -96,42 +166,43 @@ def cell_figures(summary: dict) -> dict:
 def bench_delays(args) -> str:
     out = Path(args.output_dir) / "delays"
     out.mkdir(parents=True, exist_ok=True)
-    cells = [(r, j, d) for r in args.runtimes for j in (["-"] if r == "sync" else args.joins) for d in args.delays]
+    cells = [
+        (task, r, j, d) for task in args.tasks for r in args.runtimes for j in (["-"] if r == "sync" else args.joins) for d in args.delays
+    ]  # fmt: skip
     rows = [
-        f"`{args.robot_task}` at {args.fps} Hz, {args.episodes} finished episodes per cell from seed {args.seed}; "
-        f"checkpoint `{Path(args.policy_path).name}`. d: the inference delay in actions, held by an added latency "
-        "of (d - 1/2) periods. Held steps: periods without a command (ctvam-eval-async: its stall S over T). Action jump: the largest change of a "
-        "command over one step (max norm, commands in [-1, 1]).",
+        f"{', '.join(args.tasks)} at {args.fps} Hz in real time, at least {args.episodes} finished episodes per cell from seed "
+        f"{args.seed}; checkpoint `{Path(args.policy_path).name}`. d: the inference delay in actions, held by an added latency "
+        "of (d - 1/2) periods. Held steps: periods without a command (ctvam-eval-async: its stall S over T). Action jump: the "
+        "largest change of a command over one step (max norm, commands in [-1, 1]).",
         "",
-        "| runtime | join | d | success [95% CI] | held steps % | commands Hz | action jump mean/max |",
-        "|---|---|---|---|---|---|---|",
+        "| task | runtime | join | d | success [95% CI] | held steps % | commands Hz | action jump mean/max |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     points = []
-    for runtime, join, delay in tqdm(cells, desc="delays", unit="run"):
-        s = run_cell(args, runtime, join, delay, out)
+    for task, runtime, join, delay in tqdm(cells, desc="delays", unit="run"):
+        s = run_cell(args, task, runtime, join, delay, out)
         hz = "-" if s["commands_hz"] is None else f"{s['commands_hz']:.1f}"
         jumps = "-" if s["jump_mean"] is None else f"{s['jump_mean']:.3f}/{s['jump_max']:.3f}"
         success = format_success(s["successes"], s["episodes"]) if s["episodes"] else "no episode finished"
-        rows.append(f"| {runtime} | {join} | {delay} | {success} | {s['held_pct']:.1f} | {hz} | {jumps} |")
-        points.append({"runtime": runtime, "join": join, "delay": delay, **s})
+        rows.append(f"| {task} | {runtime} | {join} | {delay} | {success} | {s['held_pct']:.1f} | {hz} | {jumps} |")
+        points.append({"task": task, "runtime": runtime, "join": join, "delay": delay, **s})
     (out / "delays.json").write_text(json.dumps(points, indent=2))
-    plot = out / "img" / f"delays_{args.robot_task}.png"
-    plot_success_against_delay(points, plot, f"CT-VAM on {args.robot_task}: success against the inference delay")
-    return "\n".join(rows) + f"\n\n![success against delay](img/{plot.name})"
+    for task in args.tasks:
+        plot = out / "img" / f"delays_{task}.png"
+        plot_success_against_delay([p for p in points if p["task"] == task], plot, f"CT-VAM on {task}: success against the inference delay")
+        rows.append(f"\n![{task}: success against delay](img/{plot.name})")
+    return "\n".join(rows)
 
 
 def add_delays_args(sub) -> None:
     p = sub.add_parser("delays", help="success against the inference delay, per join and runtime (simulated robot)")
     p.add_argument("--policy.path", dest="policy_path", required=True, help="a CT-VAM checkpoint trained on the Fetch suite")
-    p.add_argument("--robot.task", dest="robot_task", default="push", help="the Fetch task")
+    p.add_argument("--tasks", nargs="+", default=["push", "pick_and_place"], choices=sorted(TASK_DESCRIPTIONS), help="Fetch tasks")
     p.add_argument("--delays", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8], help="inference delays d, in actions")
     p.add_argument("--joins", nargs="+", default=["none", "fci"], help="--policy.inpainting values (trained, fci, hard, rtc, none)")
     p.add_argument("--runtimes", nargs="+", choices=RUNTIMES, default=["rtc"], help="where the policy runs")
     p.add_argument("--episodes", type=int, default=30, help="finished episodes per cell")
-    p.add_argument("--fps", type=int, default=25, help="the control rate (Fetch's is 25 Hz)")
+    p.add_argument("--fps", type=int, default=10, help="the wall-clock control rate of the simulated robot (see above)")
     p.add_argument("--seed", type=int, default=1000, help="first episode's seed (beyond the recorded ones)")
     p.add_argument("--image_size", type=int, default=96, help="camera frames, as the policy was trained on")
-    p.add_argument("--robot.real_time", dest="real_time", type=lambda v: v.lower() == "true", default=True,
-                   help="fetch_sim's real_time: false leaves the sim's own stepping out of robot time (for a CPU whose sim step nears a period)")
     p.add_argument("--output_dir", default="outputs/bench", help="runs go to OUTPUT_DIR/delays")
-

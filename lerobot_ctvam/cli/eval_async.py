@@ -253,14 +253,8 @@ def _warm_up(policy, env, processors) -> None:
     policy.reset()
 
 
-@parser.wrap()
-def eval_async_main(cfg: AsyncEvalConfig) -> dict:
-    logging.info(pformat(asdict(cfg)))
-    set_seed(cfg.seed)
-    output_dir = Path(cfg.output_dir)
-    (output_dir / "videos").mkdir(parents=True, exist_ok=True)
-
-    envs = make_env(cfg.env, n_envs=cfg.eval.batch_size, use_async_envs=cfg.eval.use_async_envs)
+def load_policy(cfg: AsyncEvalConfig):
+    """The policy and its processors as lerobot-eval makes them: (policy, (env_pre, env_post, pre), post)."""
     policy = make_policy(cfg=cfg.policy, env_cfg=cfg.env, rename_map=cfg.rename_map)
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
@@ -272,13 +266,52 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
         },
     )
     env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
-    processors = (env_pre, env_post, preprocessor)
+    return policy, (env_pre, env_post, preprocessor), postprocessor
 
+
+def evaluate_mode(cfg: AsyncEvalConfig, env, policy, processors, postprocessor, mode: str, film_batch, progress, name: str):
+    """All episodes of one task in one mode: (episodes, (batch, its first episode's length, its frames)).
+    Frames are kept for ``film_batch`` (None: every batch, and the longest first episode is kept)."""
+    queue = AsyncChunkQueue(
+        policy,
+        mode=mode,
+        overlap=cfg.overlap,
+        control_period_s=cfg.control_period_s,
+        adaptive_overlap=cfg.adaptive_overlap,
+        overlap_bounds=(cfg.overlap_min, cfg.overlap_max or max(1, chunk_length(policy) // 2)),
+        postprocessor=postprocessor,
+        seed=cfg.seed,
+    )
+    episodes: list[EpisodeResult] = []
+    film = None
+    with queue:
+        for batch_ix in range(-(-cfg.eval.n_episodes // cfg.eval.batch_size)):
+            start = cfg.seed + batch_ix * env.num_envs if cfg.seed is not None else None
+            seeds = list(range(start, start + env.num_envs)) if start is not None else None
+            frames = [] if film_batch is None or batch_ix == film_batch else None
+            batch = rollout(env, queue, processors, cfg.control_period_s, seeds, frames)
+            if frames is not None and (film is None or batch[0].n_actions > film[1]):
+                film = (batch_ix, batch[0].n_actions, frames)
+            episodes += batch
+            progress.update()
+            progress.set_postfix(task=name, mode=mode, success=f"{np.mean([e.success for e in episodes]):.0%}")
+    return episodes[: cfg.eval.n_episodes], film
+
+
+@parser.wrap()
+def eval_async_main(cfg: AsyncEvalConfig) -> dict:
+    logging.info(pformat(asdict(cfg)))
+    set_seed(cfg.seed)
+    output_dir = Path(cfg.output_dir)
+    (output_dir / "videos").mkdir(parents=True, exist_ok=True)
+
+    envs = make_env(cfg.env, n_envs=cfg.eval.batch_size, use_async_envs=cfg.eval.use_async_envs)
+    policy, processors, postprocessor = load_policy(cfg)
     tasks = [(suite, task_id, env) for suite, by_id in envs.items() for task_id, env in by_id.items()]
-    n_batches = -(-cfg.eval.n_episodes // cfg.eval.batch_size)
     results: dict[str, dict[str, dict]] = {}
     per_episode: dict[str, dict[str, list]] = {}
     _warm_up(policy, tasks[0][2], processors)
+    n_batches = -(-cfg.eval.n_episodes // cfg.eval.batch_size)
     progress = tqdm(total=len(tasks) * len(cfg.modes) * n_batches, desc="ctvam-eval-async")
     try:
         for suite, task_id, env in tasks:
@@ -286,38 +319,15 @@ def eval_async_main(cfg: AsyncEvalConfig) -> dict:
             traces = {}
             shown = None  # batch whose first episode is plotted and filmed: the longest one of the first mode
             for mode in cfg.modes:
-                queue = AsyncChunkQueue(
-                    policy,
-                    mode=mode,
-                    overlap=cfg.overlap,
-                    control_period_s=cfg.control_period_s,
-                    adaptive_overlap=cfg.adaptive_overlap,
-                    overlap_bounds=(cfg.overlap_min, cfg.overlap_max or max(1, chunk_length(policy) // 2)),
-                    postprocessor=postprocessor,
-                    seed=cfg.seed,
+                episodes, (shown, n_actions, frames) = evaluate_mode(
+                    cfg, env, policy, processors, postprocessor, mode, shown, progress, name
                 )
-                episodes: list[EpisodeResult] = []
-                film = None  # (batch, its first episode's length, its frames)
-                with queue:
-                    for batch_ix in range(n_batches):
-                        start = cfg.seed + batch_ix * env.num_envs if cfg.seed is not None else None
-                        seeds = list(range(start, start + env.num_envs)) if start is not None else None
-                        frames = [] if shown is None or batch_ix == shown else None
-                        batch = rollout(env, queue, processors, cfg.control_period_s, seeds, frames)
-                        if frames is not None and (film is None or batch[0].n_actions > film[1]):
-                            film = (batch_ix, batch[0].n_actions, frames)
-                        episodes += batch
-                        progress.update()
-                        progress.set_postfix(task=name, mode=mode, success=f"{np.mean([e.success for e in episodes]):.0%}")
-                shown, n_actions, frames = film
-                episode = episodes[shown * env.num_envs]
                 write_video(
                     str(output_dir / "videos" / f"{name}_{mode}_episode_{shown * env.num_envs}.mp4"),
                     frames[: n_actions + 1],
                     env.unwrapped.metadata["render_fps"],
                 )
-                traces[mode] = episode.trace
-                episodes = episodes[: cfg.eval.n_episodes]
+                traces[mode] = episodes[shown * env.num_envs].trace
                 results.setdefault(name, {})[mode] = summarize(episodes, cfg.control_period_s)
                 per_episode.setdefault(name, {})[mode] = [
                     {k: v for k, v in asdict(e).items() if k != "trace"} for e in episodes

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
+from lerobot.utils.feature_spec import FeatureSpec
 
 from lerobot_ctvam.envs.config_fetch_sim import FetchSimConfig
 from lerobot_ctvam.envs.fetch import FetchEnv
@@ -32,6 +33,18 @@ ROBOT_STATE_NAMES = [
     "finger_r.vel", "finger_l.vel",
 ]  # fmt: skip
 ROBOT_ACTION_NAMES = ["x.vel", "y.vel", "z.vel", "gripper.pos"]  # the suite's dx, dy, dz (5 cm/step at 1), gripper (> 0 opens)
+
+# What lerobot-policy-server must declare to serve fetch_sim (its --semantics, --features, --action_feature).
+SEMANTICS = "fetch_sim-delta-v1"
+ACTION_FEATURE = FeatureSpec("action", (len(ROBOT_ACTION_NAMES),), "float32", names=ROBOT_ACTION_NAMES, semantics=SEMANTICS)
+
+
+def observation_features(image_size: int, state_dim: int = len(ROBOT_STATE_NAMES)) -> list[FeatureSpec]:
+    """fetch_sim's observation as the server declares it: the state with its names, then the cameras."""
+    state = FeatureSpec("observation.state", (state_dim,), "float32", names=ROBOT_STATE_NAMES[:state_dim], semantics=SEMANTICS)
+    cameras = [FeatureSpec(f"observation.images.{v}", (image_size, image_size, 3), "uint8", "rgb", semantics=SEMANTICS) for v in CAMERAS]
+    return [state, *cameras]
+
 
 # A period counts as missed (the arm holds) once 1.5 periods have passed since the last step: the
 # control loop's own jitter never inserts a hold step.

@@ -324,10 +324,10 @@ class AsyncChunkQueue:
             shape = (batch[OBS_STATE].shape[0], chunk_length(self.policy), self.policy.action_dim)
             noise = uniform_noise(shape, generator=self._generator)
             inpainting = self.mode if self.mode in LEFTOVER_JOINS else "none"
-            # The K_ov leftover actions execute while this chunk is computed: the inference delay.
+            # All K_ov leftover actions execute while this chunk is computed: the delay, all of it pinned.
             delay = None if y_ov is None else y_ov.shape[1]
             chunk = self.policy.predict_action_chunk(
-                batch, noise=noise, prev_chunk_left_over=y_ov, inference_delay=delay, inpainting=inpainting
+                batch, noise=noise, prev_chunk_left_over=y_ov, inference_delay=delay, inpainting=inpainting, pinned=delay
             )
         else:
             if self.policy.config.observation_delta_indices is not None:

@@ -5,7 +5,7 @@
 --inference.type=rtc`), the policy server and our `AsyncChunkQueue` alike, and `join_for` turns them
 into what the Euler loop needs:
 
-* ``trained``: the first min(d, m) actions are given clean, at their own flow time 1, to a model trained
+* ``trained``: the first min(K, m) actions are given clean, at their own flow time 1, to a model trained
   to continue such a prefix (``rtc_training_max_delay`` = m > 0: the training-time form of real-time
   chunking); the rest of the K actions, if any, join as in ``fci``;
 * ``fci``: the first K actions are kept on the flow path (1 - tau) eps + tau Y_ov (`flow.Overlap`), so
@@ -15,8 +15,14 @@ into what the Euler loop needs:
   the leftover with prefix weights over the execution horizon; the chunk only approaches Y_ov;
 * ``none``: the leftover is ignored.
 
-d = the inference delay (the actions that execute while the chunk is computed), K = max(d, 1), at most
-the leftover's length. Everything is in the policy's normalised action space.
+d = the inference delay LeRobot's engines pass, ceil(L * fps) for a turnaround L: while the chunk is computed,
+d - 1 or d actions execute, depending on where L falls between the control ticks. K = the leftover actions
+sure to run meanwhile, d - 1 (1 at d = 1; FCI and hard fix at least 1) (a caller that knows the count passes it as ``pinned``; our
+`AsyncChunkQueue` does), at most the leftover's length. Pinning an action that does not run makes the
+engine execute it from the new chunk, and the next chunk, requested at once, pins the old plan again: with
+LeRobot's default queue threshold the engine replans back to back, and every join that pinned d actions
+kept replaying the start of an old plan (docs/deploy.md, "Why FCI stalled at a delay of 2").
+Everything is in the policy's normalised action space.
 """
 
 import numbers
@@ -125,6 +131,12 @@ def checked_leftover(prev_chunk_left_over, action_dim: int) -> Tensor:
     return prev_chunk_left_over
 
 
+def sure_to_run(inference_delay: int) -> int:
+    """The leftover actions certain to execute while a chunk is computed, from LeRobot's inference delay
+    d = ceil(L * fps): d - 1 from d = 2 on; at d = 1 the one action about to run."""
+    return max(inference_delay - 1, min(inference_delay, 1))
+
+
 def join_for(
     mode: Inpainting,
     prev_chunk_left_over: Tensor | None,
@@ -133,9 +145,12 @@ def join_for(
     execution_horizon: int | None,
     rtc_processor: RTCProcessor,
     trained_max_delay: int = 0,
+    pinned: int | None = None,
 ) -> Join:
     """The join of ``prev_chunk_left_over`` into a chunk sampled from ``noise`` (B, H, d_a).
-    trained_max_delay: the checkpoint's ``rtc_training_max_delay`` (how long a clean prefix it learned)."""
+    trained_max_delay: the checkpoint's ``rtc_training_max_delay`` (how long a clean prefix it learned).
+    pinned: how many leading leftover actions execute while the chunk is computed, where the caller knows
+    it exactly; None: `sure_to_run(inference_delay)` (the whole leftover if no delay is given)."""
     if mode not in INPAINTING_MODES:
         raise ValueError(f"Unknown inpainting {mode!r}; choose from {list(INPAINTING_MODES)}.")
     if mode == "trained" and trained_max_delay <= 0:
@@ -154,9 +169,11 @@ def join_for(
     delay = leftover.shape[1] if delay is None else delay
     if mode == "rtc":
         return Join(guidance=rtc_guidance(rtc_processor, leftover, delay, execution_horizon))
-    k = min(max(delay, 1), leftover.shape[1])
+    if pinned is None:
+        pinned = sure_to_run(delay) if inference_delay is not None else leftover.shape[1]
+    k = min(max(pinned, 1), leftover.shape[1])
     if mode != "trained":
         return Join(overlap=Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode=mode))
-    d = min(delay, trained_max_delay, leftover.shape[1])
+    d = min(pinned, trained_max_delay, leftover.shape[1])
     rest = Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode="fci") if k > d else None
     return Join(overlap=rest, prefix=leftover[:, :d] if d else None)
