@@ -154,6 +154,7 @@ def test_lerobot_s_trained_rtc_mode_selects_the_trained_join():
         ({"prev_chunk_left_over": [[0.0] * 4]}, TypeError, "prev_chunk_left_over must be a torch.Tensor"),
         ({"prev_chunk_left_over": torch.full((3, 4), float("nan"))}, ValueError, "prev_chunk_left_over contains NaN"),
         ({"prev_chunk_left_over": torch.zeros(3, 5)}, ValueError, "last dim must be the policy's 4 action dims"),
+        ({"pinned": -1}, ValueError, "pinned must be an int >= 0"),
     ],
 )
 def test_prefix_arguments_are_checked_by_name(kwargs, error, match):

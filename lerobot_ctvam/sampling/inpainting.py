@@ -15,10 +15,10 @@ into what the Euler loop needs:
   the leftover with prefix weights over the execution horizon; the chunk only approaches Y_ov;
 * ``none``: the leftover is ignored.
 
-d = the inference delay LeRobot's engines pass, ceil(L * fps) for a turnaround L: while the chunk is computed,
-d - 1 or d actions execute, depending on where L falls between the control ticks. K = the leftover actions
-sure to run meanwhile, d - 1 (1 at d = 1; FCI and hard fix at least 1) (a caller that knows the count passes it as ``pinned``; our
-`AsyncChunkQueue` does), at most the leftover's length. Pinning an action that does not run makes the
+d = the inference delay LeRobot's engines pass, ceil(L * fps) for a turnaround L: while the chunk is
+computed, d - 1 or d actions execute, depending on where L falls between the control ticks. K = the
+leftover actions sure to run meanwhile, d - 1 (1 at d = 1; FCI and hard fix at least 1), at most the
+leftover's length; a caller that knows the count passes it as ``pinned`` (our `AsyncChunkQueue` does). Pinning an action that does not run makes the
 engine execute it from the new chunk, and the next chunk, requested at once, pins the old plan again: with
 LeRobot's default queue threshold the engine replans back to back, and every join that pinned d actions
 kept replaying the start of an old plan (docs/deploy.md, "Why FCI stalled at a delay of 2").
@@ -171,6 +171,8 @@ def join_for(
         return Join(guidance=rtc_guidance(rtc_processor, leftover, delay, execution_horizon))
     if pinned is None:
         pinned = sure_to_run(delay) if inference_delay is not None else leftover.shape[1]
+    elif isinstance(pinned, bool) or not isinstance(pinned, numbers.Integral) or pinned < 0:
+        raise ValueError(f"pinned must be an int >= 0 (leftover actions), got {pinned!r}.")
     k = min(max(pinned, 1), leftover.shape[1])
     if mode != "trained":
         return Join(overlap=Overlap(actions=leftover[:, :k], noise=noise[:, :k], mode=mode))
