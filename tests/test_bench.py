@@ -152,19 +152,20 @@ def test_the_served_checkpoint_overrides_its_config_and_links_the_rest(tmp_path)
 
 
 @pytest.mark.slow
-def test_the_delay_sweep_runs_the_rtc_engine_and_the_policy_server(tmp_path):
-    """`ctvam-bench delays` end to end on a tiny checkpoint: one short cell per runtime, its table and plot."""
+def test_the_delay_sweep_runs_through_the_policy_server(tmp_path):
+    """`ctvam-bench delays` end to end on a tiny checkpoint: one short cell through lerobot-policy-server and its
+    remote client (the RTC engine's lerobot-rollout line is the same without the server: tests/test_fetch_sim.py)."""
     checkpoint = write_fetch_checkpoint(tmp_path / "ckpt", task="push")
     run = subprocess.run(
         [
             str(Path(sys.executable).with_name("ctvam-bench")), "delays", f"--policy.path={checkpoint}", "--tasks", "push",
-            "--delays", "1", "--joins", "fci", "--runtimes", "rtc", "server", "--episodes", "1", "--image_size", "32",
+            "--delays", "1", "--joins", "fci", "--runtimes", "server", "--episodes", "1", "--image_size", "32",
             "--fps", "5", f"--output_dir={tmp_path / 'bench'}",  # 200 ms periods: a slow CI host stays under H
         ],
         capture_output=True, text=True, timeout=400, env={**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"},
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
     points = json.loads((tmp_path / "bench" / "delays" / "delays.json").read_text())
-    assert [(p["runtime"], p["delay"]) for p in points] == [("rtc", 1), ("server", 1)]
+    assert [(p["runtime"], p["delay"]) for p in points] == [("server", 1)]
     assert all(p["episodes"] >= 1 for p in points), points
     assert (tmp_path / "bench" / "delays" / "img" / "delays_push.png").stat().st_size > 0
