@@ -4,7 +4,6 @@ to lerobot-rollout --inference.type=remote driving the simulated Fetch robot, on
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from lerobot.remote_inference import ExecutionConfig, ModelConfig, ProtocolError
 from lerobot.transport import ZenohConfig
 
 from conftest import write_fetch_checkpoint
+from lerobot_ctvam.bench.delays import free_port
 from lerobot_ctvam.envs.fetch_sim import ACTION_FEATURE as ACTION
 from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES, SEMANTICS, observation_features
 from lerobot_ctvam.envs.fetch_spec import CAMERAS
@@ -42,12 +42,6 @@ def server_config(checkpoint: Path, features: list[FeatureSpec]) -> ServerConfig
         execution=ExecutionConfig(supported_modes=["chunk", "rtc_guided"], action_fps=FPS, rtc=RTCConfig(execution_horizon=8)),
         zenoh=ZenohConfig(listen_endpoints=["tcp/127.0.0.1:7447"]), features=features, action_feature=ACTION,
     )  # fmt: skip
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def default_sigint() -> None:

@@ -49,12 +49,12 @@ def added_latency_s(delay: int, fps: int) -> float:
     return (delay - 0.5) / fps
 
 
-def fetch_sim_rollout(args, task: str, seed_results: Path, duration_s: float, *options: str) -> list[str]:
+def fetch_sim_rollout(args, task: str, results: Path, duration_s: float, *options: str) -> list[str]:
     """`lerobot-rollout` on the simulated robot in real time, episodes one after another from --seed."""
     return [
         str(BIN / "lerobot-rollout"), "--robot.type=fetch_sim", f"--robot.task={task}", f"--robot.seed={args.seed}",
         f"--robot.fps={args.fps}", f"--robot.image_size={args.image_size}", "--robot.real_time=true",
-        f"--robot.reset_pause_s={RESET_PAUSE_S}", f"--robot.results_path={seed_results}", *options,
+        f"--robot.reset_pause_s={RESET_PAUSE_S}", f"--robot.results_path={results}", *options,
         f"--task={TASK_DESCRIPTIONS[task]}", f"--fps={args.fps}", f"--duration={duration_s:.0f}",
         "--return_to_initial_position=false", "--play_sounds=false",
     ]  # fmt: skip
@@ -78,7 +78,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_served(args, task: str, checkpoint: Path, client: list[str], log: Path) -> None:
+def run_served(args, checkpoint: Path, client: list[str], log: Path) -> None:
     """lerobot-policy-server serving ``checkpoint`` to ``client`` (a remote lerobot-rollout), then stopped."""
     port, horizon = free_port(), json.loads((checkpoint / "config.json").read_text())["chunk_size"]
     server = [
@@ -138,7 +138,7 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
     duration = args.episodes * (EPISODE_LENGTH / args.fps + RESET_PAUSE_S) * 1.15 + 10
     if runtime == "server":
         checkpoint = served_checkpoint(Path(args.policy_path), out / f"{name}_checkpoint", inpainting=join, simulated_latency_s=latency)
-        run_served(args, task, checkpoint, fetch_sim_rollout(args, task, results, duration), out / f"{name}.log")
+        run_served(args, checkpoint, fetch_sim_rollout(args, task, results, duration), out / f"{name}.log")
     else:
         policy = [f"--policy.path={args.policy_path}", f"--policy.simulated_latency_s={latency}", "--device=cpu"]
         if runtime == "rtc":
