@@ -19,6 +19,7 @@ from lerobot.scripts import lerobot_rollout  # noqa: F401  (registers LeRobot's 
 
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench import cli as bench
+from lerobot_ctvam.cli import export
 from lerobot_ctvam.cli.eval_async import AsyncEvalConfig
 from lerobot_ctvam.envs.record import RecordConfig
 
@@ -31,7 +32,7 @@ CONFIGS = {
     "lerobot-rollout": RolloutConfig,
     "lerobot-policy-server": ServerConfig,
 }
-ARGPARSE = {"ctvam-bench": bench.build_parser}
+ARGPARSE = {"ctvam-bench": bench.build_parser, "ctvam-export": export.build_parser}
 FENCE = re.compile(r"```(?:bash|sh|shell)\n(.*?)```", re.DOTALL)
 
 

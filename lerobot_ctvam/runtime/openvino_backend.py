@@ -183,6 +183,19 @@ class OpenVINOCTVAM:
         outputs = compiled([t.contiguous().numpy() for t in inputs])
         return [torch.from_numpy(outputs[i]) for i in range(len(outputs))]
 
+    def export(self, obs: Observation, out_dir: Path) -> None:
+        """Write the two graphs for `obs`'s shapes (batch 1 on an onboard computer) as OpenVINO IR:
+        out_dir/encoder.xml (+ .bin) and out_dir/velocity.xml, fp32 weights (`ctvam-export`)."""
+        two_views = obs.wrist is not None
+        inputs = (obs.primary, *([obs.wrist] if two_views else []), obs.state, obs.task_id)
+        save = _openvino().save_model
+        save(self._convert(lambda: _Encoder(self.model, two_views), inputs), out_dir / "encoder.xml", compress_to_fp16=False)
+        with torch.no_grad():
+            memory = flatten_memory(self.model.encode(obs))
+        actions = torch.zeros(obs.state.shape[0], self.model.config.chunk_size, self.model.action_dim)
+        velocity_inputs = (actions, torch.zeros(obs.state.shape[0]), *memory)
+        save(self._convert(lambda: _Velocity(self.model), velocity_inputs), out_dir / "velocity.xml", compress_to_fp16=False)
+
     def encode(self, obs: Observation) -> list[dict[str, KV]]:
         two_views = obs.wrist is not None
         inputs = (obs.primary, *([obs.wrist] if two_views else []), obs.state, obs.task_id)  # no None inputs
