@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lerobot.robots.utils import make_robot_from_config
+from lerobot.robots.utils import episode_ended, make_robot_from_config, start_episode
 
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.envs.config_fetch_sim import FetchSimConfig
@@ -28,8 +28,8 @@ def make_robot(tmp_path, **overrides):
 
 
 @pytest.mark.timeout(120)
-def test_the_sim_keeps_real_time_and_runs_episodes_back_to_back(tmp_path):
-    robot = make_robot(tmp_path, episode_length=10, reset_pause_s=0.0, results_path=tmp_path / "results.json")
+def test_the_sim_keeps_real_time_and_holds_when_no_command_comes(tmp_path):
+    robot = make_robot(tmp_path, episode_length=10, results_path=tmp_path / "results.json")
     robot.connect()
     obs = robot.get_observation()
     assert list(obs) == [*ROBOT_STATE_NAMES, "external", "gripper"] == list(robot.observation_features)
@@ -38,24 +38,23 @@ def test_the_sim_keeps_real_time_and_runs_episodes_back_to_back(tmp_path):
     for _ in range(3):
         assert robot.send_action({**COMMAND, "z.vel": 1.0}) == {**COMMAND, "z.vel": 1.0}
     assert robot.get_observation()["grip_z.pos"] > start_z + 0.05  # 3 steps up at 5 cm per step, less lag
-    time.sleep(0.4)  # 10 periods without a command: the arm holds while the sim goes on
+    time.sleep(0.4)  # 10 periods without a command: the arm holds while the sim goes on, to the episode's end
     robot.get_observation()
-    for _ in range(15):
-        robot.send_action({**COMMAND, "x.vel": 5.0})  # clipped to Fetch's [-1, 1]
     robot.disconnect()
-    results = json.loads((tmp_path / "results.json").read_text())
-    episodes = results["episodes"]
-    assert [e["seed"] for e in episodes] == list(range(len(episodes))) and len(episodes) >= 2
-    assert episodes[0]["steps"] == 10 and episodes[0]["held_steps"] >= 5
-    assert results["summary"]["episodes"] == len(episodes) and results["summary"]["steps"] == 10 * len(episodes)
+    (episode,) = json.loads((tmp_path / "results.json").read_text())["episodes"]
+    assert (episode["seed"], episode["steps"], episode["held_steps"]) == (0, 10, 7)
 
 
-def test_commands_are_ignored_while_the_scene_is_reset(tmp_path):
-    robot = make_robot(tmp_path, episode_length=2, reset_pause_s=0.3)
+def test_an_ended_episode_ignores_commands_until_lerobot_starts_the_next(tmp_path):
+    robot = make_robot(tmp_path, episode_length=2)
     robot.connect()
-    for _ in range(5):  # two finish episode 1, three come during the pause
+    assert episode_ended(robot) is False
+    for _ in range(5):  # two finish episode 1, three come after its end
         robot.send_action(COMMAND)
-    time.sleep(0.35)
+    assert episode_ended(robot)
+    time.sleep(0.3)  # the scene is set up again: no robot time passes
+    start_episode(robot)  # as lerobot-rollout does (then it resets its inference engine)
+    assert not episode_ended(robot)
     for _ in range(2):
         robot.send_action(COMMAND)
     robot.disconnect()
@@ -89,7 +88,7 @@ def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference
     results = tmp_path / "results.json"
     run = subprocess.run(
         [
-            ROLLOUT, "--robot.type=fetch_sim", f"--robot.image_size={IMAGE}", "--robot.episode_length=8",
+            ROLLOUT, "--robot.type=fetch_sim", f"--robot.image_size={IMAGE}", "--robot.episode_length=8", "--robot.fps=10",
             f"--robot.results_path={results}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
             f"--policy.path={checkpoint}", f"--policy.inpainting={inpainting}", f"--inference.type={inference}",
             f"--policy.inference_backend={backend}",
@@ -102,4 +101,6 @@ def test_lerobot_rollout_drives_ctvam_on_the_simulated_robot(tmp_path, inference
     assert f"Creating inference engine: {inference}" in run.stderr
     assert "inference error" not in run.stderr, run.stderr[-3000:]
     summary = json.loads(results.read_text())["summary"]
-    assert summary["episodes"] >= 1 and summary["steps"] > summary["held_steps"]  # the policy's commands moved it
+    assert summary["steps"] > summary["held_steps"]  # the policy's commands moved it
+    # LeRobot's rollout started each next episode, with its engine reset (LeRobot's SimRobot protocol)
+    assert summary["episodes"] >= 2 and "Sim episode ended, starting a new one" in run.stderr

@@ -197,7 +197,7 @@ def test_lerobot_eval_runs_on_a_checkpoint_saved_with_the_positions_as_inputs(tr
 def test_lerobot_rollout_drives_the_simulated_robot_with_checkpoints_trained_on_positions(trained, tmp_path, variant):
     results = tmp_path / "results.json"
     run(
-        "lerobot-rollout", "--robot.type=fetch_sim", f"--robot.image_size={SIZE}", "--robot.episode_length=8",
+        "lerobot-rollout", "--robot.type=fetch_sim", f"--robot.image_size={SIZE}", "--robot.episode_length=8", "--robot.fps=10",
         f"--robot.results_path={results}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
         f"--policy.path={trained[variant]}", "--inference.type=sync", f"--task={TASK_DESCRIPTIONS['push']}",
         "--fps=10", "--duration=2", "--device=cpu", "--return_to_initial_position=false", "--play_sounds=false",

@@ -39,7 +39,6 @@ from lerobot_ctvam.envs.fetch_spec import EPISODE_LENGTH, TASK_DESCRIPTIONS
 from lerobot_ctvam.stats import format_success
 
 RUNTIMES = ("rtc", "server", "sync", "eval_async")
-RESET_PAUSE_S = 0.5
 DEFAULT_REFILL_ACTIONS = 0.5 * 25  # lerobot-rollout --inference.type=remote refills at 0.5 s: 12.5 actions at 25 Hz
 SERVER_READY_S = 180
 BIN = Path(sys.executable).parent
@@ -54,7 +53,7 @@ def fetch_sim_rollout(args, task: str, results: Path, duration_s: float, *option
     return [
         str(BIN / "lerobot-rollout"), "--robot.type=fetch_sim", f"--robot.task={task}", f"--robot.seed={args.seed}",
         f"--robot.fps={args.fps}", f"--robot.image_size={args.image_size}", "--robot.real_time=true",
-        f"--robot.reset_pause_s={RESET_PAUSE_S}", f"--robot.results_path={results}", *options,
+        f"--robot.results_path={results}", *options,
         f"--task={TASK_DESCRIPTIONS[task]}", f"--fps={args.fps}", f"--duration={duration_s:.0f}",
         "--return_to_initial_position=false", "--play_sounds=false",
     ]  # fmt: skip
@@ -134,8 +133,8 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
         (row,) = json.loads((eval_dir / "eval_async_info.json").read_text())["results"][task].values()
         results.write_text(json.dumps({"summary": row}, indent=2))
         return cell_figures(row)
-    # Episodes of up to EPISODE_LENGTH periods, the reset pause between them, and the warm-up beside.
-    duration = args.episodes * (EPISODE_LENGTH / args.fps + RESET_PAUSE_S) * 1.15 + 10
+    # Episodes of up to EPISODE_LENGTH periods, each after its first chunk (a cold start), and the warm-up.
+    duration = args.episodes * (EPISODE_LENGTH + delay) / args.fps * 1.15 + 10
     if runtime == "server":
         checkpoint = served_checkpoint(Path(args.policy_path), out / f"{name}_checkpoint", inpainting=join, simulated_latency_s=latency)
         run_served(args, checkpoint, fetch_sim_rollout(args, task, results, duration), out / f"{name}.log")

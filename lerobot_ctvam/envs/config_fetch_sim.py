@@ -5,6 +5,7 @@ from pathlib import Path
 
 from lerobot.robots.config import RobotConfig
 
+from lerobot_ctvam.envs.configuration_fetch import FetchEnvConfig
 from lerobot_ctvam.envs.fetch_spec import EPISODE_LENGTH, FPS, check_image_size, parse_tasks
 
 
@@ -18,10 +19,7 @@ class FetchSimConfig(RobotConfig):
     seed: the first episode's start; every later episode takes the next seed.
     image_size: camera frames (square), as the policy's training data had them.
     fps: the sim's control rate (Fetch's own is 25 Hz): it advances one step per period of wall time.
-    episode_length: steps before an episode ends unsolved and the next one starts.
-    reset_pause_s: after each episode the scene is reset and, for this long, commands are ignored (the
-        arm holds; no step counts), as a robot waits while its scene is set up again. The policy keeps
-        running and sees the new scene, so the next episode does not start on the last one's plan.
+    episode_length: steps before an episode ends unsolved (lerobot-rollout then starts the next one).
     results_path: where `disconnect` writes the episodes' outcomes as JSON (None: log them only).
     real_time: the sim's own stepping and rendering count as robot time, so the arm steps once per period
         of wall time as hardware does (needs a sim step shorter than the period). False: robot time leaves
@@ -35,16 +33,22 @@ class FetchSimConfig(RobotConfig):
     image_size: int = 96
     fps: int = FPS
     episode_length: int = EPISODE_LENGTH
-    reset_pause_s: float = 1.0
     results_path: Path | None = None
     real_time: bool = False
+
+    @property
+    def env(self) -> FetchEnvConfig:
+        """The suite's env config for this task: LeRobot's rollout takes a simulated robot's env processors
+        (identity for Fetch) from it."""
+        size = self.image_size
+        return FetchEnvConfig(
+            task=self.task, episode_length=self.episode_length, observation_height=size, observation_width=size
+        )
 
     def __post_init__(self):
         super().__post_init__()
         if len(parse_tasks(self.task)) != 1:
             raise ValueError(f"fetch_sim runs one task at a time, got task={self.task!r}.")
         check_image_size("fetch_sim image_size", self.image_size, self.image_size)
-        if self.reset_pause_s < 0:
-            raise ValueError(f"fetch_sim reset_pause_s must be >= 0, got {self.reset_pause_s}.")
         if self.fps <= 0 or self.episode_length <= 0:
             raise ValueError(f"fetch_sim needs fps > 0 and episode_length > 0, got {self.fps} and {self.episode_length}.")

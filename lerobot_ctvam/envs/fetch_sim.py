@@ -2,10 +2,13 @@
 
 It keeps time like a real arm: from the first command on, the sim advances one control step per period
 of wall time whether or not an action came. A period without an action holds the arm (no motion, the last gripper command), so an
-inference that stalls costs the episode time, as it would on hardware. Episodes follow one another, each
-from the next seed (solved starts drawn again, as in the suite), with a pause between them in which
-commands are ignored (`reset_pause_s`); their outcomes are logged, and written as JSON at disconnect
-when `results_path` is set.
+inference that stalls costs the episode time, as it would on hardware.
+
+Episodes follow LeRobot's protocol for simulated robots (`lerobot.robots.SimRobot`): when one ends, the arm
+ignores commands until `lerobot-rollout` starts the next (`start_episode`, from the next seed; solved starts
+drawn again, as in the suite) and resets its inference engine, so that every episode starts from a fresh
+plan, as on a robot whose scene is set up again between episodes. The robot clock restarts with the
+episode's first command. Outcomes are logged, and written as JSON at disconnect when `results_path` is set.
 """
 
 import json
@@ -15,6 +18,8 @@ from typing import Any
 
 import numpy as np
 from lerobot.robots.robot import Robot
+from lerobot.robots.sim_robot import SimRobot
+from lerobot.sim.types import EnvDescriptor
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 from lerobot.utils.feature_spec import FeatureSpec
 
@@ -51,15 +56,23 @@ def observation_features(image_size: int, state_dim: int = len(ROBOT_STATE_NAMES
 MISSED_PERIOD = 1.5
 
 
-class FetchSim(Robot):
+class FetchSim(SimRobot):
+    """A SimRobot for LeRobot's episode protocol (`episode_ended`, `start_episode`), with its own scene."""
+
     config_class = FetchSimConfig
     name = "fetch_sim"
     # LeRobot's remote and RTC engines hold the robot while they wait for actions (see `hold`).
     supports_command_hold = True
 
     def __init__(self, config: FetchSimConfig):
-        super().__init__(config)
+        Robot.__init__(self, config)  # not SimRobot's, which makes a LeRobot env: the scene is built at connect
         self.config = config
+        # What LeRobot's rollout checks a checkpoint and a policy server's declarations against.
+        self.descriptor = EnvDescriptor(
+            sim_type="fetch_sim", semantics=SEMANTICS, features=tuple(observation_features(config.image_size)),
+            action_feature=ACTION_FEATURE, control_mode="delta", fps=config.fps, tasks={config.task: [0]},
+            max_episode_steps=config.episode_length, robot_type=self.name,
+        )  # fmt: skip
         self.period_s = 1.0 / config.fps
         self.episodes: list[dict[str, Any]] = []
         self._env: FetchEnv | None = None
@@ -91,7 +104,6 @@ class FetchSim(Robot):
     def connect(self, calibrate: bool = True) -> None:
         size = self.config.image_size
         self._env = FetchEnv(self.config.task, size, size, size, size, self.config.episode_length)
-        self._last_step_s: float | None = None
         self._start_episode(self.config.seed)
         logger.info("fetch_sim connected: %s, %d Hz, first seed %d", self.config.task, self.config.fps, self.config.seed)
 
@@ -121,10 +133,10 @@ class FetchSim(Robot):
         if not np.isfinite(values).all():
             raise ValueError(f"fetch_sim got a non-finite action {action}.")
         command = np.clip(np.array(values, dtype=np.float32), -1.0, 1.0)
+        if self._episode is None:
+            return dict(zip(ROBOT_ACTION_NAMES, command.tolist(), strict=True))  # ignored: the episode has ended
         if self._last_step_s is None:
             self._last_step_s = time.perf_counter() - self.period_s
-        if self._in_reset_pause():
-            return dict(zip(ROBOT_ACTION_NAMES, command.tolist(), strict=True))  # ignored: the scene is being reset
         self._hold_missed_periods()
         early_s = self._last_step_s + self.period_s - time.perf_counter()
         if early_s > 0:  # a command comes at most once per period, as a real controller takes it
@@ -134,6 +146,17 @@ class FetchSim(Robot):
 
     def hold(self) -> None:
         """Nothing to send: a period without a command already holds the arm (a held step)."""
+
+    @property
+    def episode_ended(self) -> bool:
+        return self.is_connected and self._episode is None
+
+    def start_episode(self, seed: int | None = None) -> None:
+        """The next episode (LeRobot's rollout calls this once `episode_ended`): from `seed`, by default the
+        seed after the last episode's."""
+        if seed is None:
+            seed = self.episodes[-1]["seed"] + 1 if self.episodes else self.config.seed
+        self._start_episode(seed)
 
     @check_if_not_connected
     def disconnect(self) -> None:
@@ -166,33 +189,24 @@ class FetchSim(Robot):
         }
 
     def _start_episode(self, seed: int) -> None:
-        started = time.perf_counter()
         self._observation, info = self._env.reset(seed=seed)
-        if self._last_step_s is not None:  # the reset takes no robot time either
-            self._last_step_s += time.perf_counter() - started
-        self._episode = {
+        self._last_step_s: float | None = None  # the robot clock starts with the episode's first command
+        self._episode: dict[str, Any] | None = {
             "seed": seed, "success": False, "steps": 0, "held_steps": 0, "action_jumps": [],
             "resampled_starts": info["resampled_starts"],
         }  # fmt: skip
         self._gripper = 0.0
         self._last_command: np.ndarray | None = None
-        self._paused_until = time.perf_counter() + (self.config.reset_pause_s if self.episodes else 0.0)
-
-    def _in_reset_pause(self) -> bool:
-        """True while the scene is being reset after an episode; the robot clock restarts when it ends."""
-        if time.perf_counter() >= self._paused_until:
-            self._last_step_s = max(self._last_step_s, self._paused_until)
-            return False
-        self._last_step_s = time.perf_counter()
-        return True
 
     def _hold_missed_periods(self) -> None:
-        if self._last_step_s is None or self._in_reset_pause():  # the clock starts with the first command
+        if self._episode is None or self._last_step_s is None:  # the clock starts with the first command
             return
         # Counted once, so a sim step slower than a period cannot keep this catching up forever.
         missed = int((time.perf_counter() - self._last_step_s) / self.period_s - (MISSED_PERIOD - 1))
         for _ in range(missed):
             self._step(np.array([0.0, 0.0, 0.0, self._gripper], dtype=np.float32), held=True)
+            if self._episode is None:  # it ran out holding
+                break
 
     def _step(self, command: np.ndarray, held: bool) -> None:
         episode = self._episode
@@ -216,4 +230,4 @@ class FetchSim(Robot):
                 "fetch_sim episode %d (seed %d): %s in %d steps",
                 len(self.episodes), episode["seed"], "solved" if episode["success"] else "not solved", episode["steps"],
             )
-            self._start_episode(episode["seed"] + 1)
+            self._episode = None  # commands are ignored until start_episode
