@@ -16,22 +16,24 @@ pytestmark = pytest.mark.slow  # two OpenVINO conversions and a subprocess, abou
 
 # Run as the onboard computer would: torch, LeRobot, transformers and this package cannot be imported.
 WITHOUT_TORCH = """
+import json
 import sys
 for name in ("torch", "lerobot", "transformers", "lerobot_ctvam", "safetensors"):
     sys.modules[name] = None
 sys.path.insert(0, sys.argv[1])
+import numpy as np
 import ctvam_runner
 gaps = ctvam_runner.check(sys.argv[1])
 runner = ctvam_runner.CTVAMRunner(sys.argv[1])
-observation = {key: __import__("numpy").zeros((runner.image_size,) * 2 + (3,), "uint8") for key in runner.camera_keys}
-observation[runner.state_key] = __import__("numpy").zeros(len(runner._affine[runner.state_key][0]), "float32")
+observation = {key: np.zeros((runner.image_size, runner.image_size, 3), np.uint8) for key in runner.camera_keys}
+observation[runner.state_key] = np.zeros(len(runner._affine[runner.state_key][0]), np.float32)
 chunk = runner.predict_chunk(observation, runner.tasks[0])
 torch_missing = False
 try:
     import torch
 except ImportError:
     torch_missing = True
-print(__import__("json").dumps({"gaps": gaps, "chunk_shape": list(chunk.shape), "torch_missing": torch_missing}))
+print(json.dumps({"gaps": gaps, "chunk_shape": list(chunk.shape), "torch_missing": torch_missing}))
 """
 
 

@@ -81,12 +81,12 @@ def export_policy(policy_path: Path, output: Path) -> Path:
     return output
 
 
-def reference_observation(spec: dict, affine: dict, seed: int) -> dict[str, np.ndarray]:
+def reference_observation(spec: dict, seed: int) -> dict[str, np.ndarray]:
     """A robot-side observation: uint8 (S, S, 3) frames and a state near the training statistics."""
     rng = np.random.default_rng(seed)
     s = spec["image_size"]
     observation = {key: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for key in spec["camera_keys"]}
-    center, scale = (np.asarray(v, np.float32) for v in affine[OBS_STATE])
+    center, scale = (np.asarray(v, np.float32) for v in spec["affine"][OBS_STATE])
     observation[OBS_STATE] = center + rng.standard_normal(center.shape).astype(np.float32) / scale
     return observation
 
@@ -98,7 +98,7 @@ def write_reference_chunks(policy: CTVAMPolicy, pre, post, spec: dict, path: Pat
     observation, all from the same noise."""
     task_id, h, d = 0, spec["chunk_size"], spec["action_dim"]
     noise = np.random.default_rng(0).uniform(-1, 1, (h, d)).astype(np.float32)
-    observations = [reference_observation(spec, spec["affine"], seed) for seed in (1, 2)]
+    observations = [reference_observation(spec, seed) for seed in (1, 2)]
 
     def chunk(observation: dict, **join) -> np.ndarray:
         raw = {k: v.copy() for k, v in observation.items()}

@@ -45,6 +45,11 @@ def unflatten_memory(flat: tuple[Tensor, ...]) -> list[dict[str, KV]]:
     ]
 
 
+def encoder_inputs(obs: Observation) -> tuple[Tensor, ...]:
+    """The encoder graph's inputs, in `_Encoder.forward`'s order: no None for a missing wrist camera."""
+    return (obs.primary, *([obs.wrist] if obs.wrist is not None else []), obs.state, obs.task_id)
+
+
 class _Encoder(nn.Module):
     """encode() with tensor inputs and a flat tuple of K/V outputs, as OpenVINO's converter needs."""
 
@@ -186,10 +191,9 @@ class OpenVINOCTVAM:
     def export(self, obs: Observation, out_dir: Path) -> None:
         """Write the two graphs for `obs`'s shapes (batch 1 on an onboard computer) as OpenVINO IR:
         out_dir/encoder.xml (+ .bin) and out_dir/velocity.xml, fp32 weights (`ctvam-export`)."""
-        two_views = obs.wrist is not None
-        inputs = (obs.primary, *([obs.wrist] if two_views else []), obs.state, obs.task_id)
+        inputs = encoder_inputs(obs)
         save = _openvino().save_model
-        save(self._convert(lambda: _Encoder(self.model, two_views), inputs), out_dir / "encoder.xml", compress_to_fp16=False)
+        save(self._convert(lambda: _Encoder(self.model, obs.wrist is not None), inputs), out_dir / "encoder.xml", compress_to_fp16=False)
         with torch.no_grad():
             memory = flatten_memory(self.model.encode(obs))
         actions = torch.zeros(obs.state.shape[0], self.model.config.chunk_size, self.model.action_dim)
@@ -197,10 +201,9 @@ class OpenVINOCTVAM:
         save(self._convert(lambda: _Velocity(self.model), velocity_inputs), out_dir / "velocity.xml", compress_to_fp16=False)
 
     def encode(self, obs: Observation) -> list[dict[str, KV]]:
-        two_views = obs.wrist is not None
-        inputs = (obs.primary, *([obs.wrist] if two_views else []), obs.state, obs.task_id)  # no None inputs
+        inputs = encoder_inputs(obs)
         key = ("encoder", *(tuple(t.shape) for t in inputs))
-        compiled = self._compile(key, lambda: _Encoder(self.model, two_views), inputs)
+        compiled = self._compile(key, lambda: _Encoder(self.model, obs.wrist is not None), inputs)
         return unflatten_memory(tuple(self._run(compiled, inputs)))
 
     def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
