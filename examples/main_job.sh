@@ -10,6 +10,10 @@ STEPS="${CTVAM_STEPS:-5500}"          # about 15 minutes of training on a 2-core
 LR="${CTVAM_LR:-1e-3}"                # the small preset's
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
+# CTVAM_AUX=1: the encoder also learns to predict the block and goal positions the simulator recorded, a
+# training-only target a real robot's dataset does not have (docs/main_job.md, "The auxiliary target").
+AUX_ARGS=()
+if [[ "${CTVAM_AUX:-0}" == 1 ]]; then AUX_ARGS=(--policy.aux_target_key=observation.environment_state); fi
 
 bash examples/setup_venv.sh
 BIN="${CTVAM_VENV:-$HOME/.venvs/ctvam}/bin"
@@ -23,7 +27,7 @@ mkdir -p "$OUT"
 start=$SECONDS
 
 echo "== [1/3] recording expert episodes: reach $((4 * EPISODES)), push $((3 * EPISODES)), pick_and_place $((2 * EPISODES)) -> $OUT/data"
-# PNG frames (no codec blur on the block's edges) and the block and goal positions as a training-only target.
+# PNG frames (no codec blur on the block's edges), and the block and goal positions for CTVAM_AUX=1.
 # One recording process per task, sharing the two cores (with two, one records reach and then
 # pick_and_place while the other records push), merged into the same dataset as one process writes.
 # Push gets the most: its expert needs the block placed within a centimetre (docs/main_job.md).
@@ -31,19 +35,17 @@ echo "== [1/3] recording expert episodes: reach $((4 * EPISODES)), push $((3 * E
     --episodes="{reach: $((4 * EPISODES)), pick_and_place: $((2 * EPISODES))}" \
     --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=3
 
-echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR) -> $OUT/train"
+echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR, ${AUX_ARGS[*]:-pixels alone}) -> $OUT/train"
 # Two torch threads and one data-loader worker: LeRobot 0.7 reads an action chunk's rows without decoding
 # their camera frames, so the loader needs a fraction of a core (docs/benchmarks.md, b).
-# aux_target_key: the encoder also learns to predict the block and goal positions (sim-only data; the
-# policy itself runs on pixels, state and task). The small preset's convolutional stem and no random
-# shift let the encoder place the block precisely (docs/main_job.md, rows J-L). The preset's lr 1e-3 for
-# 5500 steps (docs/main_job.md, "LeRobot 0.7.1").
+# The policy learns from what any LeRobot dataset has: the two cameras, the state and the task. The small
+# preset's convolutional stem and no random shift let the encoder place the block precisely (docs/results.md,
+# rows 2-3). The preset's lr 1e-3 for 5500 steps (docs/results.md, rows 7 and 15).
 # A checkpoint every quarter for the learning curve. glibc's malloc keeps freed memory instead of handing it
 # back to the kernel and faulting it in again at every step (docs/benchmarks.md, b).
 GLIBC_TUNABLES=glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=4294967296 \
 OMP_NUM_THREADS=2 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
-    --policy.aux_target_key=observation.environment_state \
-    --policy.optimizer_lr="$LR" --policy.optimizer_lr_backbone="$LR" \
+    "${AUX_ARGS[@]}" --policy.optimizer_lr="$LR" --policy.optimizer_lr_backbone="$LR" \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \
     --output_dir="$OUT/train" --trackio.enable=false 2>&1 | tee "$OUT/train.log" | stdbuf -oL tr '\r' '\n' \
@@ -54,9 +56,11 @@ OMP_NUM_THREADS=2 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small
             match($0, /loss:[0-9.]+/); printf "step %d/%d  %s  elapsed<remaining %s\n", step, total, substr($0, RSTART, RLENGTH), clock; fflush() } }
         /End of training/ { print "training done"; fflush() }'
 
-echo "== [3/3] evaluating with async FCI in the sim ($EVAL_EPISODES episodes per task) -> $OUT/eval"
+echo "== [3/3] evaluating with async FCI in the sim ($EVAL_EPISODES episodes per task, test seeds) -> $OUT/eval"
+# The test seeds from 200000, which no choice of recipe used (recipes are chosen on seeds from 1000 by
+# ctvam-bench recipes; the recording uses seeds below 1000).
 "$BIN/ctvam-eval-async" --policy.path="$OUT/train/checkpoints/last/pretrained_model" \
     --env.type=fetch --env.task="$TASKS" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=1 \
-    --modes='[fci]' --control_period_s=0.04 --overlap=4 --seed=1000 --output_dir="$OUT/eval"
+    --modes='[fci]' --control_period_s=0.04 --overlap=4 --seed=200000 --output_dir="$OUT/eval"
 
 echo "== main job done in $(( (SECONDS - start) / 60 )) min $(( (SECONDS - start) % 60 )) s; outputs in $OUT"

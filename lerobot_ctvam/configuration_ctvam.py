@@ -26,7 +26,7 @@ LIBERO_WRIST_KEY = "observation.images.image2"
 # Last components of camera keys that name a wrist (hand-eye) camera, for auto-detection.
 WRIST_KEY_HINTS = ("wrist", "gripper", "hand", "image2", "eye_in_hand")
 
-InferenceBackend = Literal["torch", "openvino", "openvino_bf16"]
+InferenceBackend = Literal["auto", "torch", "openvino", "openvino_bf16"]
 INFERENCE_BACKENDS = get_args(InferenceBackend)
 
 PRESETS: dict[str, dict] = {
@@ -146,10 +146,12 @@ class CTVAMConfig(PreTrainedConfig):
             small one, which trains from scratch.
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
-        inference_backend: what runs sampling at inference: "torch" (this module), "openvino" (OpenVINO's CPU
-            plugin, fp32; converted from the weights when the checkpoint loads, and for any new input shape) or
-            "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as AMX); measured in
-            docs/benchmarks.md. Training always runs in torch.
+        inference_backend: what runs sampling at inference: "auto" (the default: of the backends below that
+            this CPU and install can run, the one measured fastest on this checkpoint when it loads or samples
+            first, said in the log; torch on an accelerator; runtime/backend_choice.py), "torch" (this module),
+            "openvino" (OpenVINO's CPU plugin, fp32; converted from the weights when the checkpoint loads, and
+            for any new input shape) or "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as
+            AMX); measured in docs/benchmarks.md. Training always runs in torch.
         inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
             leftover actions to the new chunk (LeRobot's RTC engine, the policy server, ctvam-eval-async):
             "trained" (the executed prefix given clean to a model trained with rtc_training_max_delay > 0,
@@ -231,7 +233,7 @@ class CTVAMConfig(PreTrainedConfig):
     num_inference_steps: int = 8
     do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
-    inference_backend: InferenceBackend = "torch"
+    inference_backend: InferenceBackend = "auto"
     inpainting: Inpainting | None = None
     rtc_training_max_delay: int = 0
     simulated_latency_s: float = 0.0
@@ -315,12 +317,12 @@ class CTVAMConfig(PreTrainedConfig):
             raise ValueError(
                 f"inference_backend must be one of {list(INFERENCE_BACKENDS)}, got {self.inference_backend!r}."
             )
-        if self.inference_backend != "torch" and (self.device or "cpu") != "cpu":
+        if self.inference_backend not in ("torch", "auto") and (self.device or "cpu") != "cpu":
             raise ValueError(
                 f"inference_backend={self.inference_backend!r} runs on the CPU; got device={self.device!r} "
                 "(use inference_backend='torch' on an accelerator)."
             )
-        if self.inference_backend != "torch" and self.inference_autocast_bf16:
+        if self.inference_backend not in ("torch", "auto") and self.inference_autocast_bf16:
             raise ValueError(
                 "inference_autocast_bf16 is torch's autocast; with OpenVINO choose inference_backend='openvino_bf16'."
             )

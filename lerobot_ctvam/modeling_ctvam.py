@@ -24,7 +24,8 @@ from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest
 from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.sampling.inpainting import Inpainting, Join, join_for
 from lerobot_ctvam.nn.model import CTVAM, Observation
-from lerobot_ctvam.runtime.openvino_backend import PRECISIONS, OpenVINOCTVAM, graph_cache_root
+from lerobot_ctvam.runtime import backend_choice
+from lerobot_ctvam.runtime.openvino_backend import PRECISIONS, OpenVINOCTVAM, cpu_capabilities, graph_cache_root
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID, check_saved_processors
 
 # Set while a CT-VAM checkpoint is loaded: its weights already hold the backbone, so the DINOv3
@@ -97,6 +98,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.register_buffer("fingerprint_digest", digest)
         self.init_rtc_processor()
         self._openvino: OpenVINOCTVAM | None = None  # inference_backend="openvino*": built at load or first chunk
+        self._chosen_backend: str | None = None  # inference_backend="auto": measured at load or first chunk
         self.reset()
 
     @classmethod
@@ -346,24 +348,57 @@ class CTVAMPolicy(PreTrainedPolicy):
         return self
 
     def _runtime(self) -> OpenVINOCTVAM | None:
-        """The backend that samples (None: the torch module), converted on first use."""
-        if self.config.inference_backend == "torch":
+        """The backend that samples (None: the torch module), converted on first use; `auto` is resolved
+        by measurement the first time."""
+        backend = self.config.inference_backend
+        if backend == "auto":
+            if self._chosen_backend is None:
+                self._chosen_backend = self._choose_backend()
+            backend = self._chosen_backend
+        return self._backend(backend)
+
+    def _backend(self, backend: str) -> OpenVINOCTVAM | None:
+        if backend == "torch":
             return None
-        if self._openvino is None:
-            self._openvino = OpenVINOCTVAM(self.model, PRECISIONS[self.config.inference_backend], graph_cache_root())
+        if self._openvino is None or self._openvino.precision != PRECISIONS[backend]:
+            self._openvino = OpenVINOCTVAM(self.model, PRECISIONS[backend], graph_cache_root())
         return self._openvino
 
-    @torch.no_grad()
-    def prepare_backend(self) -> None:
-        """Convert the inference backend's graphs for one observation (batch 1) ahead of the first chunk."""
-        size, t, cfg = self.config.image_size, self.config.n_obs_steps, self.config
+    def _choose_backend(self) -> str:
+        """`inference_backend='auto'`: measure every backend this CPU can run on this checkpoint, keep the
+        fastest (runtime/backend_choice.py) and say so in the log."""
+        device = str(self.config.device or "cpu")
+        backends, left_out = backend_choice.candidates(cpu_capabilities(), device, self.config.inference_autocast_bf16)
+        if backends == ["torch"]:
+            logger.info("CT-VAM inference backend (auto): torch (%s).", "; ".join(left_out))
+            return "torch"
+        obs = self._blank_observation()
+        noise = uniform_noise((1, self.config.chunk_size, self.action_dim))
+        was_training = self.training
+        self.eval()
+        with torch.no_grad():
+            measured = backend_choice.measure(lambda b: self.model.sample(obs, noise=noise.clone(), runtime=self._backend(b)), backends)
+        self.train(was_training)
+        backend, why = backend_choice.choose(measured)
+        logger.info("CT-VAM inference backend (auto): %s%s", why, "".join(f"; not measured: {r}" for r in left_out))
+        return backend
+
+    def _blank_observation(self) -> Observation:
+        """A batch-1 observation of this policy's shapes (zeros), for conversions and timings."""
+        size, t = self.config.image_size, self.config.n_obs_steps
         image = torch.zeros(1, t, 3, size, size)
-        obs = Observation(
+        return Observation(
             primary=image, wrist=image if self.wrist_key else None, state=torch.zeros(1, t, self.state_dim),
             task_id=torch.zeros(1, dtype=torch.long),
         )
+
+    @torch.no_grad()
+    def prepare_backend(self) -> None:
+        """Convert the inference backend's graphs for one observation (batch 1) ahead of the first chunk
+        (and, for `auto`, choose the backend)."""
         self.eval()
-        self.model.sample(obs, noise=uniform_noise((1, cfg.chunk_size, self.action_dim)), runtime=self._runtime())
+        obs = self._blank_observation()
+        self.model.sample(obs, noise=uniform_noise((1, self.config.chunk_size, self.action_dim)), runtime=self._runtime())
 
     def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, join: Join | None = None) -> Tensor:
         with self._autocast():

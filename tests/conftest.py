@@ -35,6 +35,9 @@ ACTION_DIM = 4
 TINY = dict(
     preset="small",
     device="cpu",
+    # Eager torch, not the default "auto": auto's measurement converts OpenVINO graphs (seconds) at every
+    # first chunk; tests/test_backend_choice.py tests auto itself.
+    inference_backend="torch",
     image_size=IMAGE,
     backbone_hidden_size=32,
     backbone_num_layers=2,

@@ -17,7 +17,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_ctvam.bench import learning_curve, publish
 from conftest import write_fetch_checkpoint
-from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, Budget, step_seconds, table, training_dataset
+from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, RECIPES, Budget, step_seconds, table, training_dataset
 from lerobot_ctvam.bench.delays import served_checkpoint
 from lerobot_ctvam.bench.latency import bf16_emulated
 from lerobot_ctvam.bench.plots import plot_latency, plot_success
@@ -25,7 +25,7 @@ from lerobot_ctvam.envs.record import RecordConfig, record
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 
-@pytest.mark.parametrize("entry", [*POLICIES.values(), *ABLATIONS.values()], ids=lambda e: e.label)
+@pytest.mark.parametrize("entry", [*POLICIES.values(), *ABLATIONS.values(), *RECIPES.values()], ids=lambda e: e.label)
 def test_every_entry_is_a_valid_lerobot_train_policy_flag_set(entry):
     flags = dict(arg.removeprefix("--policy.").split("=", 1) for arg in entry.policy_args)
     config_class = PreTrainedConfig.get_choice_class(flags.pop("type"))
@@ -44,19 +44,35 @@ def test_ablations_differ_from_the_default_by_one_switch():
             assert len(set(entry.policy_args) - default) == 1, name
 
 
-def test_table_reports_per_task_and_mean_success(tmp_path):
-    budget = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach,push", n_episodes=4, seed=0, eval_seed=9)
-    rows = [{"label": "A", "success": {"reach": 50.0, "push": 25.0}, "steps": 10, "train_min": 1.5}]
+def test_table_reports_the_mean_and_range_of_the_draws_and_each_draw_with_its_interval(tmp_path):
+    budget = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach,push", n_episodes=4, seeds=(1, 2),
+                    eval_seeds={"validation": 9, "test": 90})
+    success = {"validation": {"reach": [50.0, 100.0], "push": [25.0, 0.0]}, "test": {"reach": [75.0, 25.0], "push": [0.0, 0.0]}}
+    rows = [{"label": "A", "success": success, "steps": 10, "train_min": 1.5}]
     text = table(rows, budget)
-    assert "| A | 50 [15, 85] | 25 [5, 70] | 37.5 | 10 | 1.5 |" in text  # Wilson intervals of 2/4 and 1/4
-    assert "10 steps at batch 2" in text and "4 episodes per task" in text
-    timed = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, seed=0, eval_seed=9, minutes=25)
-    assert "25 training minutes at batch 2" in table([{**rows[0], "success": {"reach": 0.0}}], timed)
+    assert "| A | validation | 75.0 (50-100) | 12.5 (0-25) | 43.8 | 10 | 1.5 |" in text
+    assert "| A | test | 50.0 (25-75) | 0.0 (0-0) | 25.0 | 10 | 1.5 |" in text
+    assert "| A | 2 | validation | 100 [51, 100] | 0 [0, 49] |" in text  # the second draw, Wilson of 4/4 and 0/4
+    assert "| A | 1 | test | 75 [30, 95] | 0 [0, 49] |" in text
+    assert "10 steps at batch 2" in text and "per seed (1, 2)" in text and "on the validation seeds 9..12, test seeds 90..93" in text
+    timed = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, minutes=25)
+    assert timed.seeds == (1000, 2000, 3000) and timed.eval_seeds == {"validation": 1000, "test": 200000}
+    assert "25 training minutes at batch 2" in table([{**rows[0], "success": {"test": {"reach": [0.0] * 3}}}], timed)
     with pytest.raises(ValueError, match="minutes must be positive"):
-        Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, seed=0, eval_seed=9, minutes=0)
-    plot_success(rows, ["reach", "push"], 4, tmp_path / "s.png", "t")
+        Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, minutes=0)
+    with pytest.raises(ValueError, match="each once"):
+        Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach", n_episodes=4, seeds=(1, 1))
+    plot_success(rows, ["reach", "push"], "test", 4, tmp_path / "s.png", "t")
     plot_latency([("a", 10.0, 12.0), ("b", 100.0, 150.0)], tmp_path / "l.png", "t")
     assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
+
+
+def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is_its_own_row():
+    assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].policy_args)
+    assert POLICIES["ctvam"] == RECIPES["pixels"] and ABLATIONS["tars"].policy_args == RECIPES["pixels"].policy_args
+    assert set(RECIPES["aux"].policy_args) - set(RECIPES["pixels"].policy_args) == {f"--policy.aux_target_key={OBS_ENV_STATE}"}
+    for name, entry in RECIPES.items():  # one change a row
+        assert len(set(entry.policy_args) - set(RECIPES["pixels"].policy_args)) == (name != "pixels"), name
 
 
 def test_bf16_rows_are_left_out_only_where_bf16_matmuls_are_emulated():
@@ -77,13 +93,15 @@ def test_step_seconds_reads_the_last_logged_interval():
 
 @pytest.mark.slow
 def test_policies_without_the_position_target_train_on_a_copy_without_positions(tmp_path):
-    """ACT and diffusion would take the sim-only positions as an input the env never gives; CT-VAM learns them."""
+    """ACT and diffusion would take the sim-only positions as an input the env never gives; CT-VAM never takes
+    them as an input (it learns them as a target or leaves them)."""
     root = tmp_path / "data"
     record(draccus.parse(RecordConfig, args=["--env.type=fetch", "--env.observation_height=32", "--env.observation_width=32",
                                              f"--root={root}", "--tasks=reach", "--episodes_per_task=2", "--positions=true"]))
-    budget = Budget("local/fetch_mt", root, steps=10, batch_size=2, tasks="reach", n_episodes=4, seed=0, eval_seed=9)
+    budget = Budget("local/fetch_mt", root, steps=10, batch_size=2, tasks="reach", n_episodes=4, seeds=(0,))
     bin_dir = Path(sys.executable).parent
     assert training_dataset(POLICIES["ctvam"], budget, tmp_path / "out", bin_dir) == root
+    assert training_dataset(POLICIES["ctvam_aux"], budget, tmp_path / "out", bin_dir) == root
     copy = training_dataset(POLICIES["act"], budget, tmp_path / "out", bin_dir)
     meta = LeRobotDatasetMetadata("local/fetch_mt", root=copy)
     assert OBS_ENV_STATE not in meta.features and meta.total_frames == LeRobotDatasetMetadata("local/fetch_mt", root=root).total_frames

@@ -1,18 +1,23 @@
-"""Success on the Fetch suite at an equal training budget: ``ctvam-bench success`` and ``ctvam-bench ablations``.
+"""Success on the Fetch suite at an equal training budget: ``ctvam-bench success``, ``ablations`` and ``recipes``.
 
-Every entry is trained by ``lerobot-train`` on the same dataset with the same batch size and seed, for
-the same steps or (``--minutes``) the same wall-clock minutes, then evaluated by ``lerobot-eval`` on the
-same fixed seeds. Each run lives in its own directory under ``--output_dir`` and is reused when its
-``eval_info.json`` is already there, so an interrupted benchmark resumes where it stopped.
+Every entry is trained by ``lerobot-train`` on the same dataset with the same batch size, for the same
+steps or (``--minutes``) the same wall-clock minutes, once per training seed (one draw each: two draws of
+one recipe differ by up to 28 points), then every draw is evaluated by ``lerobot-eval`` on the same fixed
+seed sets: validation seeds, on which recipes are chosen, and test seeds, on which no choice is made and
+which the headline figures report. Each draw lives in its own directory under ``--output_dir``
+(``<entry>/seed_<seed>/``) and is reused when its training time and its ``eval_info.json`` files are
+there, so an interrupted benchmark resumes where it stopped.
 """
 
 import json
+import os
 import re
 import shutil
 import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import mean
 
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_ENV_STATE
@@ -29,18 +34,32 @@ class Entry:
     policy_args: list[str]
 
 
-# LeRobot's policies with their own optimiser presets (CT-VAM: the main job's) and random backbones
-# (GroupNorm in diffusion's ResNet, as Diffusion Policy trains it from scratch). Diffusion's U-Net has
-# Diffusion Policy's original widths (256, 512, 1024): LeRobot's default (512, 1024, 2048) trained at
-# 5.1 s/step on two cores, beyond any shared budget. Chunks fit 50-step Fetch episodes: CT-VAM's H=8 for
-# ACT (its default 100 would run a whole episode open loop), horizon 16 with 8 executed actions for
-# diffusion, which also keeps every frame (its default drops the last 7 of each episode, all of a reach
-# episode) and samples with DDIM in 8 steps, as the paper compares. No entry augments its images (CT-VAM's
-# recipe has no random shift; diffusion's random crop is off by default).
+# The main job's recipe from pixels alone (examples/main_job.sh): the small preset (conv stem, no random shift,
+# lr 1e-3) on the cameras, the state and the task, what any LeRobot dataset has. Each other recipe is one
+# change against it, kept as a row whether or not it helped.
+_PIXELS = ["--policy.type=ctvam", "--policy.preset=small"]
+RECIPES = {
+    "pixels": Entry("CT-VAM (small), pixels alone", _PIXELS),
+    # The sim-only block and goal positions as a training target (a real robot's dataset has none).
+    "aux": Entry("CT-VAM (small) + sim positions as a training target", [*_PIXELS, f"--policy.aux_target_key={OBS_ENV_STATE}"]),
+    # DrQ's augmentation: with the positions as a target it cost push precision (the block moves in the image
+    # while its target stays); from pixels alone the gripper and the block move together.
+    "shift4": Entry("CT-VAM (small), pixels alone, 4 px random shift", [*_PIXELS, "--policy.image_random_shift=4"]),
+    # Explicit image coordinates: 16 spatial soft-argmax keypoints per view and tapped layer as dense tokens.
+    "keypoints16": Entry("CT-VAM (small), pixels alone, 16 keypoints", [*_PIXELS, "--policy.num_keypoints=16"]),
+}
+
+# LeRobot's policies with their own optimiser presets and random backbones (GroupNorm in diffusion's ResNet,
+# as Diffusion Policy trains it from scratch). Diffusion's U-Net has Diffusion Policy's original widths
+# (256, 512, 1024): LeRobot's default (512, 1024, 2048) trained at 5.1 s/step on two cores, beyond any
+# shared budget. Chunks fit 50-step Fetch episodes: CT-VAM's H=8 for ACT (its default 100 would run a whole
+# episode open loop), horizon 16 with 8 executed actions for diffusion, which also keeps every frame (its
+# default drops the last 7 of each episode, all of a reach episode) and samples with DDIM in 8 steps, as
+# the paper compares. No entry augments its images (CT-VAM's recipe has no random shift; diffusion's
+# random crop is off by default).
 POLICIES = {
-    # The main job's recipe (docs/main_job.md): the small preset (conv stem, no random shift, lr 1e-3) and the
-    # sim-only block and goal positions as a training target.
-    "ctvam": Entry("CT-VAM (small)", ["--policy.type=ctvam", "--policy.preset=small", f"--policy.aux_target_key={OBS_ENV_STATE}"]),
+    "ctvam": RECIPES["pixels"],
+    "ctvam_aux": RECIPES["aux"],
     "diffusion": Entry(
         "Diffusion",
         [
@@ -53,16 +72,21 @@ POLICIES = {
     "act": Entry("ACT", ["--policy.type=act", *RANDOM_RESNET, "--policy.chunk_size=8", "--policy.n_action_steps=8"]),
 }
 
-_CTVAM = POLICIES["ctvam"].policy_args
-# The paper's ablations, each one switch away from the default CT-VAM (TARS, N_q = 32, learnable queries).
+# The paper's ablations from pixels alone, each one switch away from the default CT-VAM (TARS, N_q = 32,
+# learnable queries).
 ABLATIONS = {
-    "tars": Entry("TARS, N_q=32 (default)", _CTVAM),
-    "shared_softmax": Entry("shared softmax", [*_CTVAM, "--policy.attention=shared_softmax"]),
-    "nq4": Entry("N_q=4", [*_CTVAM, "--policy.num_action_queries=4"]),
-    "nq64": Entry("N_q=64", [*_CTVAM, "--policy.num_action_queries=64"]),
-    "fixed_queries": Entry("fixed queries", [*_CTVAM, "--policy.learnable_action_queries=false"]),
-    "plain": Entry("no TARS (plain flow matching)", [*_CTVAM, "--policy.attention=plain"]),
+    "tars": Entry("TARS, N_q=32 (default)", _PIXELS),
+    "shared_softmax": Entry("shared softmax", [*_PIXELS, "--policy.attention=shared_softmax"]),
+    "nq4": Entry("N_q=4", [*_PIXELS, "--policy.num_action_queries=4"]),
+    "nq64": Entry("N_q=64", [*_PIXELS, "--policy.num_action_queries=64"]),
+    "fixed_queries": Entry("fixed queries", [*_PIXELS, "--policy.learnable_action_queries=false"]),
+    "plain": Entry("no TARS (plain flow matching)", [*_PIXELS, "--policy.attention=plain"]),
 }
+
+# Recipes are chosen on the validation seeds and reported on the test seeds, which no choice used; the
+# recordings use seeds below 1000.
+EVAL_SEEDS = {"validation": 1000, "test": 200000}
+TRAINING_SEEDS = (1000, 2000, 3000)
 
 
 @dataclass(frozen=True)
@@ -73,34 +97,41 @@ class Budget:
     batch_size: int
     tasks: str
     n_episodes: int
-    seed: int
-    eval_seed: int
+    seeds: tuple[int, ...] = TRAINING_SEEDS  # one training draw per seed
+    eval_seeds: dict[str, int] | None = None  # seed set name -> its first seed; None: EVAL_SEEDS
     # Equal wall-clock training minutes instead of equal steps: each entry's steps come from a timed probe.
     minutes: float | None = None
 
     def __post_init__(self):
         if self.minutes is not None and self.minutes <= 0:
             raise ValueError(f"--minutes must be positive, got {self.minutes}.")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"--seeds must name at least one training seed, each once, got {list(self.seeds)}.")
+        if self.eval_seeds is None:
+            object.__setattr__(self, "eval_seeds", dict(EVAL_SEEDS))
 
 
 # A probe of this many steps times the last log interval: start-up and the loader's first batches fall before it.
 PROBE_STEPS, PROBE_LOG_FREQ = 40, 20
+# glibc's malloc keeps freed memory in the trainer instead of faulting it in again at every step (as the
+# main job trains; docs/benchmarks.md, b).
+TRAIN_ENV = {"GLIBC_TUNABLES": "glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=4294967296"}
 
 
-def run_logged(cmd: list[str], log: Path) -> None:
+def run_logged(cmd: list[str], log: Path, env: dict[str, str] | None = None) -> None:
     with log.open("w") as f:
-        result = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False)
+        result = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False, env={**os.environ, **(env or {})})
     if result.returncode:
         raise RuntimeError(f"{cmd[0]} failed (exit {result.returncode}); see {log}")
 
 
-def _train_cmd(entry: Entry, budget: Budget, dataset_root: Path, steps: int, output_dir: Path, bin_dir: Path,
+def _train_cmd(entry: Entry, budget: Budget, dataset_root: Path, steps: int, seed: int, output_dir: Path, bin_dir: Path,
                log_freq: int = 100, save: bool = True) -> list[str]:
     return [
         str(bin_dir / "lerobot-train"), *entry.policy_args, "--policy.push_to_hub=false",
         "--policy.device=cpu", f"--dataset.repo_id={budget.dataset_repo_id}",
         f"--dataset.root={dataset_root}", f"--steps={steps}",
-        f"--batch_size={budget.batch_size}", f"--seed={budget.seed}", "--num_workers=1",
+        f"--batch_size={budget.batch_size}", f"--seed={seed}", "--num_workers=1",
         f"--log_freq={log_freq}", f"--save_freq={steps}", f"--save_checkpoint={str(save).lower()}",
         f"--output_dir={output_dir}", "--trackio.enable=false",
     ]
@@ -118,7 +149,7 @@ def step_seconds(train_log: str) -> float:
 def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> int:
     """The entry's training steps: the budget's, or as many as its probe says fit the budget's minutes.
     Kept in ``<run>/steps.txt``, so a rerun trains the same steps; the benchmark probes every entry before
-    training any, so all probes see the same machine."""
+    training any, so all probes see the same machine. Every draw of an entry trains the same steps."""
     if budget.minutes is None:
         return budget.steps
     run_dir = out / name
@@ -127,7 +158,8 @@ def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path
         run_dir.mkdir(parents=True, exist_ok=True)
         probe = run_dir / "probe"
         dataset_root = training_dataset(entry, budget, out, bin_dir)
-        run_logged(_train_cmd(entry, budget, dataset_root, PROBE_STEPS, probe, bin_dir, PROBE_LOG_FREQ, save=False), run_dir / "probe.log")
+        cmd = _train_cmd(entry, budget, dataset_root, PROBE_STEPS, budget.seeds[0], probe, bin_dir, PROBE_LOG_FREQ, save=False)
+        run_logged(cmd, run_dir / "probe.log", TRAIN_ENV)
         shutil.rmtree(probe, ignore_errors=True)  # lerobot-train writes nothing there without checkpoints
         steps_file.write_text(f"{max(1, int(budget.minutes * 60 / step_seconds((run_dir / 'probe.log').read_text())))}\n")
     return int(steps_file.read_text())
@@ -136,9 +168,10 @@ def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path
 def training_dataset(entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> Path:
     """The dataset an entry trains on. A policy that does not take the sim-only positions as a training
     target (CT-VAM's aux_target_key) would take them as an input the env never gives: it gets a copy
-    without them, made by lerobot-edit-dataset."""
+    without them, made by lerobot-edit-dataset. CT-VAM never takes them as an input, so it trains on the
+    recording itself."""
     meta = LeRobotDatasetMetadata(budget.dataset_repo_id, root=budget.dataset_root)
-    if OBS_ENV_STATE not in meta.features or any(a.startswith("--policy.aux_target_key=") for a in entry.policy_args):
+    if OBS_ENV_STATE not in meta.features or "--policy.type=ctvam" in entry.policy_args:
         return budget.dataset_root
     copy = out / "dataset_without_positions"
     if not (copy / "meta" / "info.json").exists():
@@ -155,34 +188,43 @@ def training_dataset(entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> 
     return copy
 
 
-def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Path, bin_dir: Path) -> dict:
-    """Train one entry for ``steps``, evaluate it, return its row: label, per-task success %, steps, train minutes."""
-    run_dir = out / name
-    eval_info = run_dir / "eval" / "eval_info.json"
-    timing = run_dir / "train_seconds.txt"
-    if not eval_info.exists():
-        for stale in ("train", "eval"):
-            shutil.rmtree(run_dir / stale, ignore_errors=True)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        dataset_root = training_dataset(entry, budget, out, bin_dir)
-        start = time.perf_counter()
-        run_logged(_train_cmd(entry, budget, dataset_root, steps, run_dir / "train", bin_dir), run_dir / "train.log")
-        timing.write_text(f"{time.perf_counter() - start:.0f}\n")
-        run_logged(
-            [
-                str(bin_dir / "lerobot-eval"), f"--policy.path={run_dir / 'train/checkpoints/last/pretrained_model'}",
-                "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
-                "--eval.batch_size=1", f"--seed={budget.eval_seed}", f"--output_dir={run_dir / 'eval'}",
-            ],
-            run_dir / "eval.log",
-        )
-    groups = json.loads(eval_info.read_text())["per_group"]
-    return {
-        "label": entry.label,
-        "success": {task: groups[task]["pc_success"] for task in budget.tasks.split(",")},
-        "steps": steps,
-        "train_min": int(timing.read_text()) / 60,
-    }
+def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Path, bin_dir: Path, progress=None) -> dict:
+    """Train one draw of an entry per training seed and evaluate each on every seed set; the entry's row:
+    label, steps, mean training minutes, and ``success[seed_set][task]``, one % per draw in seed order."""
+    success = {seed_set: {task: [] for task in budget.tasks.split(",")} for seed_set in budget.eval_seeds}
+    train_seconds = []
+    for seed in budget.seeds:
+        draw = out / name / f"seed_{seed}"
+        timing = draw / "train_seconds.txt"
+        if not timing.exists():
+            shutil.rmtree(draw, ignore_errors=True)
+            draw.mkdir(parents=True)
+            dataset_root = training_dataset(entry, budget, out, bin_dir)
+            start = time.perf_counter()
+            run_logged(_train_cmd(entry, budget, dataset_root, steps, seed, draw / "train", bin_dir), draw / "train.log", TRAIN_ENV)
+            timing.write_text(f"{time.perf_counter() - start:.0f}\n")
+        train_seconds.append(int(timing.read_text()))
+        # CT-VAM samples in fp32 eager torch here, whatever its default backend would choose on this CPU
+        # (bf16 moves the actions), so that every draw is evaluated the same way.
+        fp32 = ["--policy.inference_backend=torch"] if "--policy.type=ctvam" in entry.policy_args else []
+        for seed_set, first_seed in budget.eval_seeds.items():
+            eval_info = draw / f"eval_{seed_set}" / "eval_info.json"
+            if not eval_info.exists():
+                shutil.rmtree(eval_info.parent, ignore_errors=True)
+                run_logged(
+                    [
+                        str(bin_dir / "lerobot-eval"), f"--policy.path={draw / 'train/checkpoints/last/pretrained_model'}",
+                        *fp32, "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
+                        "--eval.batch_size=1", f"--seed={first_seed}", f"--output_dir={eval_info.parent}",
+                    ],
+                    draw / f"eval_{seed_set}.log",
+                )
+            groups = json.loads(eval_info.read_text())["per_group"]
+            for task, rates in success[seed_set].items():
+                rates.append(groups[task]["pc_success"])
+        if progress is not None:
+            progress.update()
+    return {"label": entry.label, "success": success, "steps": steps, "train_min": mean(train_seconds) / 60}
 
 
 def _rate_with_interval(percent: float, n: int) -> str:
@@ -190,21 +232,42 @@ def _rate_with_interval(percent: float, n: int) -> str:
     return f"{percent:.0f} [{low:.0f}, {high:.0f}]"
 
 
+def _mean_and_range(rates: list[float]) -> str:
+    return f"{mean(rates):.1f} ({min(rates):.0f}-{max(rates):.0f})"
+
+
 def table(rows: list[dict], budget: Budget) -> str:
+    """Per entry and seed set, the mean success over the draws with their range; then every draw with its
+    Wilson interval."""
     tasks = budget.tasks.split(",")
     length = f"{budget.minutes:g} training minutes" if budget.minutes is not None else f"{budget.steps} steps"
+    seed_sets = ", ".join(f"{name} seeds {first}..{first + budget.n_episodes - 1}" for name, first in budget.eval_seeds.items())
     lines = [
         (
-            f"Same dataset (`{budget.dataset_repo_id}`), {length} at batch {budget.batch_size}, training "
-            f"seed {budget.seed}; lerobot-eval on {budget.n_episodes} episodes per task, seeds from "
-            f"{budget.eval_seed}; success % [Wilson 95% interval]. Random initial weights for every vision encoder."
+            f"Same dataset (`{budget.dataset_repo_id}`), {length} at batch {budget.batch_size}, one training draw "
+            f"per seed ({', '.join(map(str, budget.seeds))}); lerobot-eval on {budget.n_episodes} episodes per "
+            f"task on the {seed_sets}. Success %: the mean over the draws (their min-max). Random initial "
+            "weights for every vision encoder."
         ),
         "",
-        f"| policy | {' | '.join(f'{t} %' for t in tasks)} | mean % | steps | train min |",
-        f"|---|{'---|' * len(tasks)}---|---|---|",
+        f"| policy | seeds | {' | '.join(f'{t} %' for t in tasks)} | mean % | steps | train min |",
+        f"|---|---|{'---|' * len(tasks)}---|---|---|",
     ]
     for row in rows:
-        rates = [row["success"][t] for t in tasks]
-        cells = " | ".join(_rate_with_interval(r, budget.n_episodes) for r in rates)
-        lines.append(f"| {row['label']} | {cells} | {sum(rates) / len(rates):.1f} | {row['steps']} | {row['train_min']:.1f} |")
+        for seed_set, per_task in row["success"].items():
+            cells = " | ".join(_mean_and_range(per_task[t]) for t in tasks)
+            overall = mean(mean(per_task[t]) for t in tasks)
+            lines.append(f"| {row['label']} | {seed_set} | {cells} | {overall:.1f} | {row['steps']} | {row['train_min']:.1f} |")
+    lines += [
+        "",
+        "Each draw, success % [Wilson 95% interval]:",
+        "",
+        f"| policy | training seed | seeds | {' | '.join(f'{t} %' for t in tasks)} |",
+        f"|---|---|---|{'---|' * len(tasks)}",
+    ]
+    for row in rows:
+        for i, seed in enumerate(budget.seeds):
+            for seed_set, per_task in row["success"].items():
+                cells = " | ".join(_rate_with_interval(per_task[t][i], budget.n_episodes) for t in tasks)
+                lines.append(f"| {row['label']} | {seed} | {seed_set} | {cells} |")
     return "\n".join(lines)

@@ -4,12 +4,14 @@
     ctvam-bench train-throughput   # samples/s of forward + backward + AdamW step
     ctvam-bench success --dataset.root=DIR    # Fetch success at an equal budget: CT-VAM, diffusion, ACT
     ctvam-bench ablations --dataset.root=DIR  # the paper's ablations on the same budget
+    ctvam-bench recipes --dataset.root=DIR    # the main job's recipe from pixels alone, one change a row
     ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
     ctvam-bench delays --policy.path=DIR    # success against the inference delay, per join and runtime
     ctvam-bench perception --policy.path=DIR --dataset.root=DIR  # the perception head's error per target dimension
 
 Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
-7-D action); success and ablations train on a recorded Fetch dataset (see bench/budget.py). All use
+7-D action); success, ablations and recipes train on a recorded Fetch dataset, one draw per training
+seed, and evaluate every draw on validation and test seeds (see bench/budget.py). All use
 random initial weights (no pretrained weight can be downloaded here). Each table is printed and
 written, with the command and the machine it ran on, to OUTPUT_DIR/<bench>/table.md (plots in its
 img/); ``--docs=docs/benchmarks.md`` also replaces the bench's section there (between markers) and
@@ -32,23 +34,25 @@ from lerobot_ctvam.bench.publish import publish
 
 
 def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str, name: str, out: Path) -> str:
-    """Train and evaluate every entry (runs under ``out``); the table, with the plot ``out/img/<name>.png``."""
+    """Train and evaluate every draw of every entry (runs under ``out``); the table, with a plot per seed set
+    ``out/img/<name>_<seed set>.png``."""
     budget = bench_budget.Budget(
         dataset_repo_id=args.dataset_repo_id, dataset_root=Path(args.dataset_root).resolve(), steps=args.steps,
-        batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seed=args.seed,
-        eval_seed=args.eval_seed, minutes=args.minutes,
+        batch_size=args.batch_size, tasks=args.tasks, n_episodes=args.n_episodes, seeds=tuple(args.seeds),
+        eval_seeds={"validation": args.validation_seed, "test": args.test_seed}, minutes=args.minutes,
     )
     chosen = {name: entries[name] for name in args.only} if args.only else entries
     bin_dir = Path(sys.executable).parent  # lerobot-train and lerobot-eval of this environment
     probes = tqdm(chosen.items(), desc=f"{args.bench}: timing probes", unit="run", disable=args.minutes is None)
     steps = {name: bench_budget.plan_steps(name, entry, budget, out, bin_dir) for name, entry in probes}
-    rows = [
-        bench_budget.train_and_eval(name, entry, budget, steps[name], out, bin_dir)
-        for name, entry in tqdm(chosen.items(), desc=args.bench, unit="run")
-    ]
-    plot = out / "img" / f"{name}.png"
-    plot_success(rows, args.tasks.split(","), args.n_episodes, plot, title)
-    return bench_budget.table(rows, budget) + f"\n\n![{title}](img/{plot.name})"
+    with tqdm(total=len(chosen) * len(budget.seeds), desc=args.bench, unit="draw") as progress:
+        rows = [bench_budget.train_and_eval(name, entry, budget, steps[name], out, bin_dir, progress) for name, entry in chosen.items()]
+    text = bench_budget.table(rows, budget)
+    for seed_set in budget.eval_seeds:
+        plot = out / "img" / f"{name}_{seed_set}.png"
+        plot_success(rows, args.tasks.split(","), seed_set, args.n_episodes, plot, f"{title}, {seed_set} seeds")
+        text += f"\n\n![{title}, {seed_set} seeds](img/{plot.name})"
+    return text
 
 
 def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
@@ -60,10 +64,14 @@ def add_budget_args(sub, name: str, entries: dict, help: str) -> None:
     length.add_argument("--steps", type=int, default=1000, help="the same training steps for every entry")
     length.add_argument("--minutes", type=float, help="the same wall-clock training minutes for every entry instead")
     p.add_argument("--batch_size", type=int, default=16)
-    p.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task")
-    p.add_argument("--seed", type=int, default=1000, help="training seed")
-    p.add_argument("--eval_seed", type=int, default=100000, help="first evaluation seed (beyond the recorded ones)")
-    p.add_argument("--output_dir", default="outputs/bench", help=f"runs go to OUTPUT_DIR/{name}/<entry>")
+    p.add_argument("--n_episodes", type=int, default=50, help="evaluation episodes per task and seed set")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(bench_budget.TRAINING_SEEDS),
+                   help="training seeds: one training draw of every entry each")
+    p.add_argument("--validation_seed", type=int, default=bench_budget.EVAL_SEEDS["validation"],
+                   help="first seed of the validation set, on which recipes are chosen (beyond the recorded seeds)")
+    p.add_argument("--test_seed", type=int, default=bench_budget.EVAL_SEEDS["test"],
+                   help="first seed of the test set, which no choice uses: the figures to report")
+    p.add_argument("--output_dir", default="outputs/bench", help=f"runs go to OUTPUT_DIR/{name}/<entry>/seed_<seed>")
     p.add_argument("--only", nargs="*", choices=sorted(entries), help="run a subset of the entries")
 
 
@@ -83,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/<bench>/table.md")
     add_budget_args(sub, "success", bench_budget.POLICIES, "Fetch success of CT-VAM, diffusion, ACT at one budget")
     add_budget_args(sub, "ablations", bench_budget.ABLATIONS, "CT-VAM ablations at one budget")
+    add_budget_args(sub, "recipes", bench_budget.RECIPES, "the main job's recipe from pixels alone against one change each")
     curve = sub.add_parser("curve", help="async FCI success of every checkpoint of a run against training minutes")
     curve.add_argument("--train_dir", required=True, help="lerobot-train's --output_dir (holds checkpoints/)")
     curve.add_argument("--train_log", required=True, help="lerobot-train's log (its first line starts the clock)")
@@ -102,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     perc.add_argument("--unit_scale", type=float, default=100.0, help="dataset units to --unit (ctvam-record stores metres)")
     perc.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/perception/table.md")
     delays.add_delays_args(sub)
-    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["delays"], perc):
+    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["recipes"], sub.choices["delays"], perc):
         add_docs_arg(p)
     return parser
 
@@ -128,8 +137,10 @@ def main() -> None:
     elif args.bench == "success":
         budget = "an equal wall-clock training budget" if name.endswith("_minutes") else "an equal training budget"
         table = bench_equal_budget(args, bench_budget.POLICIES, f"Fetch success at {budget}", name, out)
-    else:
+    elif args.bench == "ablations":
         table = bench_equal_budget(args, bench_budget.ABLATIONS, "CT-VAM ablations at an equal training budget", name, out)
+    else:
+        table = bench_equal_budget(args, bench_budget.RECIPES, "CT-VAM recipes at an equal training budget", name, out)
     print(table)
     written = publish(name, "ctvam-bench " + shlex.join(sys.argv[1:]), table, out, args.docs)
     print("\nwritten: " + ", ".join(map(str, written)))

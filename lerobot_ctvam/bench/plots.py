@@ -10,22 +10,27 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from lerobot_ctvam.stats import percent_interval, wilson_interval
+from lerobot_ctvam.stats import wilson_interval
 
-def plot_success(rows: list[dict], tasks: list[str], n_episodes: int, path: Path, title: str) -> None:
-    """Grouped bars: success % per task with Wilson 95% bars, one colour per row (``{"label", "success": {task: %}}``)."""
+def plot_success(rows: list[dict], tasks: list[str], seed_set: str, n_episodes: int, path: Path, title: str) -> None:
+    """Grouped bars on one seed set: per task and row, the mean success % over the training draws, a bar from
+    the lowest draw to the highest, and a dot per draw (rows as ``budget.train_and_eval`` returns them)."""
     width = 0.8 / len(rows)
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) + 0.3 * len(rows), 3.4))
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) + 0.3 * len(rows), 3.6))
     for i, row in enumerate(rows):
         xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
-        rates = [row["success"][task] for task in tasks]
-        bounds = [percent_interval(r, n_episodes) for r in rates]
-        ax.bar(xs, rates, width, yerr=_error_bars(rates, bounds), capsize=2, error_kw={"linewidth": 0.8}, label=row["label"])
+        draws = [row["success"][seed_set][task] for task in tasks]
+        means = [sum(d) / len(d) for d in draws]
+        spread = [[m - min(d) for m, d in zip(means, draws, strict=True)], [max(d) - m for m, d in zip(means, draws, strict=True)]]
+        ax.bar(xs, means, width, yerr=spread, capsize=2, error_kw={"linewidth": 0.8}, alpha=0.85, label=row["label"])
+        for x, d in zip(xs, draws, strict=True):
+            ax.plot([x] * len(d), d, "o", markersize=2.5, color="black", alpha=0.6, zorder=3)
     ax.set_xticks(range(len(tasks)), tasks)
-    ax.set_ylabel(f"success % ({n_episodes} episodes)")
+    n_draws = len(rows[0]["success"][seed_set][tasks[0]])
+    ax.set_ylabel(f"success % on {seed_set} seeds\n(mean of {n_draws} draws, min-max; {n_episodes} episodes each)", fontsize=8)
     ax.set_ylim(0, 100)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8, frameon=False)
+    ax.legend(fontsize=7, frameon=False)
     _save(fig, path)
 
 

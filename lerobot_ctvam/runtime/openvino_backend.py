@@ -1,4 +1,4 @@
-"""OpenVINO inference (`--policy.inference_backend=openvino` or `openvino_bf16`), CPU only.
+"""OpenVINO inference (`--policy.inference_backend=openvino` or `openvino_bf16`, or chosen by `auto`), CPU only.
 
 The model's own split is kept: the encoder part (backbone, fusion, memory K/V) becomes one compiled
 OpenVINO model that runs once per chunk, one velocity step another that runs N_FE times; the Euler loop
@@ -85,6 +85,15 @@ def _openvino():
     return openvino
 
 
+def cpu_capabilities() -> list[str] | None:
+    """OpenVINO's CPU OPTIMIZATION_CAPABILITIES (e.g. FP32, BF16, INT8); None where OpenVINO is not installed."""
+    try:
+        import openvino
+    except ImportError:
+        return None
+    return list(openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+
+
 # The modules whose code defines the converted graphs: a change to any of them makes new graphs.
 GRAPH_MODULES = ("nn.model", "nn.tars", "nn.fusion", "nn.backbone", "sampling.flow", "runtime.openvino_backend")
 
@@ -94,11 +103,12 @@ def graph_cache_root() -> Path:
     return constants.HF_LEROBOT_HOME / "ctvam_openvino"
 
 
-def graph_key(model: CTVAM, precision: str) -> str:
-    """A digest of everything the converted graphs depend on: weights, config, code, library versions."""
+def graph_key(model: CTVAM) -> str:
+    """A digest of everything the converted graphs depend on: weights, config, code, library versions. Not
+    the precision: the saved graphs are fp32, and bf16 is a compilation setting of the same graphs."""
     digest = hashlib.sha256()
     versions = (torch.__version__, transformers.__version__, _openvino().__version__)
-    for part in (repr(model.config), precision, *versions):
+    for part in (repr(model.config), *versions):
         digest.update(part.encode())
     for name in GRAPH_MODULES:
         digest.update(Path(importlib.import_module(f"lerobot_ctvam.{name}").__file__).read_bytes())
@@ -135,7 +145,7 @@ class OpenVINOCTVAM:
         if self.cache_dir is None:
             return None
         if self._graph_dir is None:
-            self._graph_dir = self.cache_dir / graph_key(self.model, self.precision)
+            self._graph_dir = self.cache_dir / graph_key(self.model)
         shapes = hashlib.sha256(repr(key[1:]).encode()).hexdigest()[:16]  # the input shapes, in a short name
         return self._graph_dir / f"{key[0].replace(' ', '_')}-{shapes}.xml"
 

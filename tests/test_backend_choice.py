@@ -1,0 +1,92 @@
+"""inference_backend='auto' (the default): the backend measured fastest on this CPU, chosen at load and logged."""
+
+import logging
+import re
+
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+
+from conftest import tiny_batch, tiny_config
+from lerobot_ctvam.configuration_ctvam import CTVAMConfig
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.runtime import backend_choice
+from lerobot_ctvam.runtime.backend_choice import BF16_TOLERANCE, Measured, candidates, choose
+from lerobot_ctvam.sampling.flow import uniform_noise
+
+# OpenVINO's CPU capabilities on the CPUs these machines have had (simulated here on any CPU).
+AVX2 = ["WINOGRAD", "FP32", "INT8", "BIN", "EXPORT_IMPORT"]
+AVX512_BF16 = ["BF16", "WINOGRAD", "FP32", "INT8", "BIN", "EXPORT_IMPORT"]
+
+
+def test_auto_is_the_default():
+    assert CTVAMConfig.__dataclass_fields__["inference_backend"].default == "auto"
+    tiny_config(inference_backend="auto", device="cuda")  # on an accelerator auto means torch, not an error
+
+
+@pytest.mark.parametrize(
+    ("capabilities", "device", "autocast", "measured", "reason"),
+    [
+        (None, "cpu", False, ["torch"], "OpenVINO is not installed"),
+        (AVX2, "cpu", False, ["torch", "openvino"], "openvino_bf16: no bf16 units"),
+        (AVX512_BF16, "cpu", False, ["torch", "openvino", "openvino_bf16"], None),
+        (AVX512_BF16, "cuda", False, ["torch"], "the policy on cuda"),
+        (AVX512_BF16, "cpu", True, ["torch"], "torch's autocast"),
+    ],
+)
+def test_candidates_follow_the_cpu_capabilities(capabilities, device, autocast, measured, reason):
+    backends, left_out = candidates(capabilities, device, autocast)
+    assert backends == measured
+    assert (reason is None and not left_out) or any(reason in line for line in left_out)
+
+
+def test_the_fastest_within_its_parity_bound_is_chosen_and_the_reason_names_every_figure():
+    measured = [Measured("torch", 30.0, 0.0), Measured("openvino", 20.0, 2e-7), Measured("openvino_bf16", 12.0, 3e-3)]
+    backend, why = choose(measured)
+    assert backend == "openvino_bf16"
+    assert "torch 30.0 ms" in why and "openvino 20.0 ms (max |diff| 2.0e-07)" in why and "openvino_bf16 12.0 ms" in why
+    # bf16 beyond its bound is not chosen however fast; the log says why.
+    off = [*measured[:2], Measured("openvino_bf16", 12.0, 2 * BF16_TOLERANCE)]
+    backend, why = choose(off)
+    assert backend == "openvino" and "beyond the bf16 bound" in why
+    assert choose([Measured("torch", 30.0, 0.0), Measured("openvino", 31.0, 1e-7)])[0] == "torch"
+
+
+def test_without_openvino_auto_is_torch_without_measuring(monkeypatch, caplog):
+    monkeypatch.setattr("lerobot_ctvam.modeling_ctvam.cpu_capabilities", lambda: None)
+    monkeypatch.setattr(backend_choice, "measure", lambda *a, **k: pytest.fail("nothing to measure"))
+    policy = CTVAMPolicy(tiny_config(inference_backend="auto")).eval()
+    with caplog.at_level(logging.INFO, logger="lerobot_ctvam.modeling_ctvam"):
+        policy.prepare_backend()
+    assert policy._chosen_backend == "torch"
+    assert "inference backend (auto): torch (OpenVINO is not installed" in caplog.text
+
+
+@pytest.mark.slow  # OpenVINO conversions
+@pytest.mark.parametrize("capabilities", [AVX2, AVX512_BF16], ids=["avx2", "avx512_bf16"])
+def test_a_loaded_checkpoint_runs_the_backend_measured_fastest(tmp_path, monkeypatch, caplog, capabilities):
+    """On this CPU, with the capability flags of another: the choice is one of the candidates, logged with
+    every figure, and the chunk it samples matches eager torch within the chosen backend's bound."""
+    ov = pytest.importorskip("openvino")
+    if "BF16" in capabilities and "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        pytest.skip("this CPU has no bf16 units: OpenVINO would refuse to compile in bf16")
+    monkeypatch.setattr("lerobot_ctvam.modeling_ctvam.cpu_capabilities", lambda: capabilities)
+    torch.manual_seed(0)
+    CTVAMPolicy(tiny_config(inference_backend="auto")).save_pretrained(tmp_path)
+    with caplog.at_level(logging.INFO, logger="lerobot_ctvam.modeling_ctvam"):
+        policy = CTVAMPolicy.from_pretrained(tmp_path)
+    chosen = policy._chosen_backend
+    backends, _ = candidates(capabilities, "cpu", False)
+    assert chosen in backends  # measured at load, not in the first control period
+    line = next(r.getMessage() for r in caplog.records if "inference backend (auto)" in r.getMessage())
+    assert all(re.search(rf"{b} [0-9.]+ ms", line) for b in backends)
+    assert ("not measured: openvino_bf16: no bf16 units" in line) == ("BF16" not in capabilities)
+
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.inference_backend = "torch"
+    eager = CTVAMPolicy.from_pretrained(tmp_path, config=config)
+    obs = {k: v for k, v in tiny_batch(config, batch_size=1, seed=3).items() if k not in ("action", "action_is_pad")}
+    noise = uniform_noise((1, config.chunk_size, eager.action_dim))
+    chunks = [p.predict_action_chunk(obs, noise=noise.clone()) for p in (policy, eager)]
+    bound = BF16_TOLERANCE if chosen == "openvino_bf16" else 1e-5
+    assert (chunks[0] - chunks[1]).abs().max() <= bound
