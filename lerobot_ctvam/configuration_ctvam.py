@@ -147,8 +147,8 @@ class CTVAMConfig(PreTrainedConfig):
         inference_autocast_bf16: run sampling under bf16 autocast (measured slower than fp32 on a 2-core
             AVX-512 CPU, see docs/benchmarks.md; for hardware with fast bf16 kernels).
         inference_backend: what runs sampling at inference: "auto" (the default: of the backends below that
-            this CPU and install can run, the one measured fastest on this checkpoint when it loads or samples
-            first, said in the log; torch on an accelerator; runtime/backend_choice.py), "torch" (this module),
+            this CPU and install can run, the one measured fastest on this checkpoint when it loads, said in
+            the log; torch in training and on an accelerator; runtime/backend_choice.py), "torch" (this module),
             "openvino" (OpenVINO's CPU plugin, fp32; converted from the weights when the checkpoint loads, and
             for any new input shape) or "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as
             AMX); measured in docs/benchmarks.md. Training always runs in torch.

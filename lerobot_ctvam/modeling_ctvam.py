@@ -98,7 +98,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.register_buffer("fingerprint_digest", digest)
         self.init_rtc_processor()
         self._openvino: OpenVINOCTVAM | None = None  # inference_backend="openvino*": built at load or first chunk
-        self._chosen_backend: str | None = None  # inference_backend="auto": measured at load or first chunk
+        self._chosen_backend: str | None = None  # inference_backend="auto": measured when a checkpoint loads
         self.reset()
 
     @classmethod
@@ -348,13 +348,12 @@ class CTVAMPolicy(PreTrainedPolicy):
         return self
 
     def _runtime(self) -> OpenVINOCTVAM | None:
-        """The backend that samples (None: the torch module), converted on first use; `auto` is resolved
-        by measurement the first time."""
+        """The backend that samples (None: the torch module), converted on first use. `auto` is measured
+        when a checkpoint loads (`prepare_backend`); until then, as in training, whose weights change
+        between evaluations, it samples in torch."""
         backend = self.config.inference_backend
         if backend == "auto":
-            if self._chosen_backend is None:
-                self._chosen_backend = self._choose_backend()
-            backend = self._chosen_backend
+            backend = self._chosen_backend or "torch"
         return self._backend(backend)
 
     def _backend(self, backend: str) -> OpenVINOCTVAM | None:
@@ -394,8 +393,10 @@ class CTVAMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def prepare_backend(self) -> None:
-        """Convert the inference backend's graphs for one observation (batch 1) ahead of the first chunk
-        (and, for `auto`, choose the backend)."""
+        """Choose the backend (`auto`) and convert its graphs for one observation (batch 1) ahead of the
+        first chunk."""
+        if self.config.inference_backend == "auto" and self._chosen_backend is None:
+            self._chosen_backend = self._choose_backend()
         self.eval()
         obs = self._blank_observation()
         self.model.sample(obs, noise=uniform_noise((1, self.config.chunk_size, self.action_dim)), runtime=self._runtime())

@@ -52,6 +52,15 @@ def test_the_fastest_within_its_parity_bound_is_chosen_and_the_reason_names_ever
     assert choose([Measured("torch", 30.0, 0.0), Measured("openvino", 31.0, 1e-7)])[0] == "torch"
 
 
+def test_a_policy_in_training_samples_in_torch_without_measuring(monkeypatch):
+    """Its weights change between evaluations: measuring (and converting graphs) is for a loaded checkpoint."""
+    monkeypatch.setattr(backend_choice, "measure", lambda *a, **k: pytest.fail("measured in training"))
+    policy = CTVAMPolicy(tiny_config(inference_backend="auto")).eval()
+    obs = {k: v for k, v in tiny_batch(policy.config, batch_size=1).items() if k not in ("action", "action_is_pad")}
+    policy.predict_action_chunk(obs)
+    assert policy._runtime() is None and policy._chosen_backend is None
+
+
 def test_without_openvino_auto_is_torch_without_measuring(monkeypatch, caplog):
     monkeypatch.setattr("lerobot_ctvam.modeling_ctvam.cpu_capabilities", lambda: None)
     monkeypatch.setattr(backend_choice, "measure", lambda *a, **k: pytest.fail("nothing to measure"))
