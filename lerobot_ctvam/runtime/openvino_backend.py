@@ -124,7 +124,8 @@ class OpenVINOCTVAM:
     cache_dir: where the converted graphs of these weights are saved and looked up (None: not kept)."""
 
     def __init__(self, model: CTVAM, precision: str, cache_dir: Path | None = None):
-        capabilities = _openvino().Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        _openvino()  # the install hint where OpenVINO is missing
+        capabilities = cpu_capabilities()
         if precision == "bf16" and "BF16" not in capabilities:
             raise RuntimeError(
                 "inference_backend='openvino_bf16': this CPU has no bf16 instructions (OpenVINO's "
