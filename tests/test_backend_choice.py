@@ -12,6 +12,7 @@ from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.runtime import backend_choice
 from lerobot_ctvam.runtime.backend_choice import BF16_TOLERANCE, Measured, candidates, choose
+from lerobot_ctvam.runtime.openvino_backend import cpu_capabilities
 from lerobot_ctvam.sampling.flow import uniform_noise
 
 # OpenVINO's CPU capabilities on the CPUs these machines have had (simulated here on any CPU).
@@ -76,8 +77,8 @@ def test_without_openvino_auto_is_torch_without_measuring(monkeypatch, caplog):
 def test_a_loaded_checkpoint_runs_the_backend_measured_fastest(tmp_path, monkeypatch, caplog, capabilities):
     """On this CPU, with the capability flags of another: the choice is one of the candidates, logged with
     every figure, and the chunk it samples matches eager torch within the chosen backend's bound."""
-    ov = pytest.importorskip("openvino")
-    if "BF16" in capabilities and "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+    pytest.importorskip("openvino")
+    if "BF16" in capabilities and "BF16" not in cpu_capabilities():
         pytest.skip("this CPU has no bf16 units: OpenVINO would refuse to compile in bf16")
     monkeypatch.setattr("lerobot_ctvam.modeling_ctvam.cpu_capabilities", lambda: capabilities)
     torch.manual_seed(0)

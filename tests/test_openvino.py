@@ -1,5 +1,9 @@
 """inference_backend='openvino': parity with eager torch on the same weights and noise."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
@@ -9,12 +13,12 @@ ov = pytest.importorskip("openvino", reason="the [openvino] extra: pip install '
 from conftest import PRIMARY, tiny_batch, tiny_config
 from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, graph_cache_root
+from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, cpu_capabilities, graph_cache_root
 
 pytestmark = pytest.mark.slow  # OpenVINO conversions, 4-10 s each
 
 H, D = 8, 4  # the tiny config's chunk and action dims
-HAS_BF16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+HAS_BF16 = "BF16" in cpu_capabilities()
 
 
 def observation(config, batch_size: int = 1) -> dict[str, torch.Tensor]:
@@ -196,3 +200,32 @@ def test_bf16_without_bf16_units_is_refused_by_name():
 def test_bad_backend_settings_are_refused(overrides, message):
     with pytest.raises(ValueError, match=message):
         tiny_config(**overrides)
+
+
+# A process that ran OpenVINO graphs and let them go, then takes a signal (Ctrl-C).
+INTERRUPTED_AFTER_OPENVINO = """
+import gc, os, signal, sys, time
+sys.path.insert(0, {tests!r})
+from conftest import tiny_batch, tiny_config
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+for _ in range(2):
+    policy = CTVAMPolicy(tiny_config(inference_backend="openvino")).eval()
+    batch = tiny_batch(policy.config, batch_size=1)
+    policy.predict_action_chunk({{k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}})
+    del policy
+    gc.collect()
+try:
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(5)
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+def test_a_signal_after_the_graphs_are_released_is_a_keyboard_interrupt_not_a_crash():
+    """Each OpenVINO Core's CPU plugin puts an alternate signal stack on the thread and gives back the one it
+    found when it goes: Cores released in the order they were made left the thread on a freed stack, and
+    the next signal killed the process with SIGSEGV instead of raising KeyboardInterrupt."""
+    child = INTERRUPTED_AFTER_OPENVINO.format(tests=str(Path(__file__).parent))
+    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0 and "interrupted" in done.stdout, (done.returncode, done.stderr[-2000:])

@@ -20,6 +20,7 @@ unnormalisation. `python ctvam_runner.py FOLDER` checks that on the machine at h
 policy's chunks saved at export (`reference_chunks.npz`) and prints the largest gap per join.
 """
 
+import functools
 import json
 import sys
 from collections import deque
@@ -30,6 +31,14 @@ import openvino
 
 JOINS = ("fci", "hard", "none")
 PARITY_TOLERANCE = 1e-5
+
+
+@functools.cache
+def openvino_core() -> openvino.Core:
+    """One Core for every runner in the process, kept to its end: each Core's CPU plugin puts its own
+    alternate signal stack on the thread and gives back the one it found when the Core goes, so Cores
+    released in the order they were made leave the thread on a freed stack (the next signal: SIGSEGV)."""
+    return openvino.Core()
 
 
 class CTVAMRunner:
@@ -49,7 +58,7 @@ class CTVAMRunner:
         self.default_join: str = spec["inpainting"] if spec["inpainting"] in JOINS else "fci"
         self._affine = {key: (np.asarray(c, np.float32), np.asarray(s, np.float32)) for key, (c, s) in spec["affine"].items()}
         self._history = {key: deque(maxlen=spec["n_obs_steps"]) for key in (*self.camera_keys, self.state_key)}
-        core = openvino.Core()
+        core = openvino_core()
         properties = {"INFERENCE_PRECISION_HINT": "f32"}
         if num_threads is not None:
             properties["INFERENCE_NUM_THREADS"] = num_threads

@@ -10,6 +10,7 @@ same checkpoint compiles the saved IR instead of tracing the torch model again (
 the start-up).
 """
 
+import functools
 import hashlib
 import importlib
 import logging
@@ -85,13 +86,22 @@ def _openvino():
     return openvino
 
 
+@functools.cache
+def openvino_core():
+    """The process's one OpenVINO Core, kept to its end. Each Core's CPU plugin puts its own alternate signal
+    stack on the thread and gives back the one it found when the Core goes: Cores released in the order they
+    were made (`openvino.compile_model` makes one per call) leave the thread on a freed stack, and the next
+    signal, Ctrl-C among them, kills the process with SIGSEGV."""
+    return _openvino().Core()
+
+
 def cpu_capabilities() -> list[str] | None:
     """OpenVINO's CPU OPTIMIZATION_CAPABILITIES (e.g. FP32, BF16, INT8); None where OpenVINO is not installed."""
     try:
-        import openvino
+        import openvino  # noqa: F401
     except ImportError:
         return None
-    return list(openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+    return list(openvino_core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
 
 
 # The modules whose code defines the converted graphs: a change to any of them makes new graphs.
@@ -184,12 +194,12 @@ class OpenVINOCTVAM:
             start = time.perf_counter()
             saved = self._saved_graph(key)
             if saved is not None and saved.is_file():
-                graph, source = _openvino().Core().read_model(saved), f"loaded from {saved.parent}"
+                graph, source = openvino_core().read_model(saved), f"loaded from {saved.parent}"
             else:
                 graph, source = self._convert(make_module, inputs), "converted to OpenVINO"
                 if saved is not None:
                     self._save(graph, saved)
-            self._compiled[key] = _openvino().compile_model(graph, "CPU", self.properties)
+            self._compiled[key] = openvino_core().compile_model(graph, "CPU", self.properties)
             self.startup_s += time.perf_counter() - start
             logger.info("CT-VAM: %s %s in %.1f s", key[0], source, time.perf_counter() - start)
         return self._compiled[key]
