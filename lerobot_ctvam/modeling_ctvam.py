@@ -97,7 +97,8 @@ class CTVAMPolicy(PreTrainedPolicy):
         digest = torch.tensor(list(digest_of(self.fingerprint)), dtype=torch.uint8)
         self.register_buffer("fingerprint_digest", digest)
         self.init_rtc_processor()
-        self._openvino: OpenVINOCTVAM | None = None  # inference_backend="openvino*": built at load or first chunk
+        # inference_backend="openvino*": one per precision, built at load or first chunk
+        self._openvino: dict[str, OpenVINOCTVAM] = {}
         self._chosen_backend: str | None = None  # inference_backend="auto": measured when a checkpoint loads
         self.reset()
 
@@ -344,7 +345,7 @@ class CTVAMPolicy(PreTrainedPolicy):
     def train(self, mode: bool = True):
         super().train(mode)
         if mode:
-            self._openvino = None  # converted from the weights of its time: training changes them
+            self._openvino = {}  # converted from the weights of its time: training changes them
         return self
 
     def _runtime(self) -> OpenVINOCTVAM | None:
@@ -359,9 +360,10 @@ class CTVAMPolicy(PreTrainedPolicy):
     def _backend(self, backend: str) -> OpenVINOCTVAM | None:
         if backend == "torch":
             return None
-        if self._openvino is None or self._openvino.precision != PRECISIONS[backend]:
-            self._openvino = OpenVINOCTVAM(self.model, PRECISIONS[backend], graph_cache_root())
-        return self._openvino
+        precision = PRECISIONS[backend]
+        if precision not in self._openvino:
+            self._openvino[precision] = OpenVINOCTVAM(self.model, precision, graph_cache_root())
+        return self._openvino[precision]
 
     def _choose_backend(self) -> str:
         """`inference_backend='auto'`: measure every backend this CPU can run on this checkpoint, keep the
@@ -379,6 +381,8 @@ class CTVAMPolicy(PreTrainedPolicy):
             measured = backend_choice.measure(lambda b: self.model.sample(obs, noise=noise.clone(), runtime=self._backend(b)), backends)
         self.train(was_training)
         backend, why = backend_choice.choose(measured)
+        # The chosen backend's graphs stay compiled; the others' go.
+        self._openvino = {p: b for p, b in self._openvino.items() if backend != "torch" and p == PRECISIONS[backend]}
         logger.info("CT-VAM inference backend (auto): %s%s", why, "".join(f"; not measured: {r}" for r in left_out))
         return backend
 

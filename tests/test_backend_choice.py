@@ -83,13 +83,17 @@ def test_a_loaded_checkpoint_runs_the_backend_measured_fastest(tmp_path, monkeyp
     monkeypatch.setattr("lerobot_ctvam.modeling_ctvam.cpu_capabilities", lambda: capabilities)
     torch.manual_seed(0)
     CTVAMPolicy(tiny_config(inference_backend="auto")).save_pretrained(tmp_path)
-    with caplog.at_level(logging.INFO, logger="lerobot_ctvam.modeling_ctvam"):
+    with caplog.at_level(logging.INFO, logger="lerobot_ctvam"):  # the choice, and the backend's compilations
         policy = CTVAMPolicy.from_pretrained(tmp_path)
     chosen = policy._chosen_backend
     backends, _ = candidates(capabilities, "cpu", False)
     assert chosen in backends  # measured at load, not in the first control period
-    line = next(r.getMessage() for r in caplog.records if "inference backend (auto)" in r.getMessage())
+    messages = [r.getMessage() for r in caplog.records]
+    chose_at = next(i for i, m in enumerate(messages) if "inference backend (auto)" in m)
+    line = messages[chose_at]
     assert all(re.search(rf"{b} [0-9.]+ ms", line) for b in backends)
+    # The chosen backend keeps the graphs its measurement compiled: none is compiled again after the choice.
+    assert not [m for m in messages[chose_at:] if m.startswith("CT-VAM: encoder")]
     assert ("not measured: openvino_bf16: no bf16 units" in line) == ("BF16" not in capabilities)
 
     config = PreTrainedConfig.from_pretrained(tmp_path)

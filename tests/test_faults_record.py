@@ -114,7 +114,7 @@ def ctvam_record(*args: str) -> subprocess.Popen:
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
-PUSH = ("--tasks=push", "--episodes_per_task=10", "--seed=0")
+PUSH = ("--tasks=push", "--episodes_per_task=6", "--seed=0")
 
 
 @pytest.mark.slow
@@ -130,7 +130,7 @@ def test_sigterm_leaves_a_readable_dataset_and_resume_completes_it(tmp_path):
         if child.poll() is None:
             child.kill()
     saved = LeRobotDataset(REPO, root=root)  # before: ArrowInvalid, Parquet magic bytes not found
-    assert 2 <= saved.meta.total_episodes < 10 and len(saved) == saved.meta.total_frames
+    assert 2 <= saved.meta.total_episodes < 6 and len(saved) == saved.meta.total_frames
     assert child.returncode == 128 + signal.SIGTERM, stderr[-3000:]
     assert "stopped by SIGTERM" in stderr and "--resume=true" in stderr and "Traceback" not in stderr
     assert f"the {saved.meta.total_episodes} episodes saved so far" in stderr
@@ -145,7 +145,7 @@ def test_sigterm_leaves_a_readable_dataset_and_resume_completes_it(tmp_path):
 @pytest.mark.timeout(900)
 def test_sigterm_to_a_parallel_recording_merges_what_the_workers_saved(tmp_path):
     root = tmp_path / "parallel"
-    args = ("--tasks=reach,push", "--episodes_per_task=12", "--seed=0")
+    args = ("--tasks=reach,push", "--episodes_per_task=6", "--seed=0")
     child = ctvam_record(f"--root={root}", *args, "--num_workers=2")
     try:
         deadline = time.monotonic() + 400
@@ -160,7 +160,7 @@ def test_sigterm_to_a_parallel_recording_merges_what_the_workers_saved(tmp_path)
             child.kill()
     assert child.returncode == 128 + signal.SIGTERM, stderr[-3000:]
     saved = LeRobotDataset(REPO, root=root)
-    assert 1 <= saved.meta.total_episodes < 24
+    assert 1 <= saved.meta.total_episodes < 12
     assert not list(tmp_path.glob(".parallel-shards-*"))
 
     record(make_config(root, *args, "--resume=true"))

@@ -167,8 +167,8 @@ def test_a_checkpoint_loaded_again_uses_its_saved_graphs(tmp_path):
     config.inference_backend = "openvino"
     first = CTVAMPolicy.from_pretrained(tmp_path, config=config)
     again = CTVAMPolicy.from_pretrained(tmp_path, config=config)
-    assert first._openvino.converted == 2 and again._openvino.converted == 0
-    assert again._openvino._graph_dir.parent == graph_cache_root()
+    assert first._openvino["f32"].converted == 2 and again._openvino["f32"].converted == 0
+    assert again._openvino["f32"]._graph_dir.parent == graph_cache_root()
     obs, noise = observation(eager.config), uniform_noise((1, H, D))
     assert torch.equal(chunk(first, obs, noise), chunk(again, obs, noise))
 

@@ -33,6 +33,10 @@ class Entry:
     label: str
     policy_args: list[str]
 
+    @property
+    def is_ctvam(self) -> bool:
+        return "--policy.type=ctvam" in self.policy_args
+
 
 # The main job's recipe from pixels alone (examples/main_job.sh): the small preset (conv stem, no random shift,
 # lr 1e-3) on the cameras, the state and the task, what any LeRobot dataset has. Each other recipe is one
@@ -171,7 +175,7 @@ def training_dataset(entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> 
     without them, made by lerobot-edit-dataset. CT-VAM never takes them as an input, so it trains on the
     recording itself."""
     meta = LeRobotDatasetMetadata(budget.dataset_repo_id, root=budget.dataset_root)
-    if OBS_ENV_STATE not in meta.features or "--policy.type=ctvam" in entry.policy_args:
+    if OBS_ENV_STATE not in meta.features or entry.is_ctvam:
         return budget.dataset_root
     copy = out / "dataset_without_positions"
     if not (copy / "meta" / "info.json").exists():
@@ -206,7 +210,7 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Pat
         train_seconds.append(int(timing.read_text()))
         # CT-VAM samples in fp32 eager torch here, whatever its default backend would choose on this CPU
         # (bf16 moves the actions), so that every draw is evaluated the same way.
-        fp32 = ["--policy.inference_backend=torch"] if "--policy.type=ctvam" in entry.policy_args else []
+        fp32 = ["--policy.inference_backend=torch"] if entry.is_ctvam else []
         for seed_set, first_seed in budget.eval_seeds.items():
             eval_info = draw / f"eval_{seed_set}" / "eval_info.json"
             if not eval_info.exists():
