@@ -43,6 +43,7 @@ PRESETS: dict[str, dict] = {
         backbone_num_registers=4,
         backbone_conv_stem=False,
         visual_layers=[2, 4, 6, 8, 10, 12],
+        inference_noise_scale=1.0,
         dim_model=512,
         n_heads=8,
         dim_feedforward=2048,
@@ -72,6 +73,9 @@ PRESETS: dict[str, dict] = {
         dim_feedforward=384,
         n_fusion_blocks=1,
         image_random_shift=0,
+        # Sampling from the noise's mean: on the main job's validation seeds, three training draws picked
+        # and pushed far more often than sampling from U[-1, 1] (docs/main_job.md, "Sampling").
+        inference_noise_scale=0.0,
         # A model this small, trained from scratch, learns push twice as well in the main job's 6000 steps
         # at 1e-3 as at 3e-4 (docs/main_job.md, "The learning rate").
         optimizer_lr=1e-3,
@@ -133,8 +137,14 @@ class CTVAMConfig(PreTrainedConfig):
         learnable_action_queries: False keeps the register-initialised queries fixed (the paper's ablation).
         action_query_noise_std: sigma_q of the noise added to the duplicated register prototypes.
         gate_init: initial value of the learned gates gamma_aq and gamma_dense.
-        tau_min / tau_max: clip range of the Beta(2, 2) flow time during training.
+        flow_time_beta: (a, b) of the Beta distribution of the training flow time; the paper's (2, 2).
+            a < b puts more samples near the noise end (tau = 0), where the chunk must come from the
+            observation alone (pi0 samples Beta(1, 1.5) in this convention).
+        tau_min / tau_max: clip range of the training flow time.
         num_inference_steps: N_FE Euler steps from noise (tau=0) to data (tau=1).
+        inference_noise_scale: sampling starts from s * eps, eps ~ U[-1, 1] (training always draws s = 1):
+            1 samples the learned distribution (the paper's), 0 integrates the flow from the noise's mean,
+            one deterministic chunk per observation. None takes the preset's (docs/main_job.md).
         do_mask_loss_for_padding: leave the copy-padded actions past an episode's end out of the loss
             (LeRobot repeats the last action there). False, as in LeRobot's Diffusion Policy: async
             execution runs a chunk's later positions, and for episodes shorter than a chunk (Fetch reach
@@ -228,9 +238,11 @@ class CTVAMConfig(PreTrainedConfig):
     dropout: float = 0.0
 
     # Rectified flow
+    flow_time_beta: list[float] = field(default_factory=lambda: [2.0, 2.0])
     tau_min: float = 0.001
     tau_max: float = 0.999
     num_inference_steps: int = 8
+    inference_noise_scale: float | None = None
     do_mask_loss_for_padding: bool = False
     inference_autocast_bf16: bool = False
     inference_backend: InferenceBackend = "auto"
@@ -295,6 +307,10 @@ class CTVAMConfig(PreTrainedConfig):
             )
         if self.num_action_queries < 1:
             raise ValueError(f"num_action_queries must be >= 1, got {self.num_action_queries}.")
+        if not 0.0 <= self.inference_noise_scale <= 1.0:
+            raise ValueError(f"inference_noise_scale must be in [0, 1], got {self.inference_noise_scale}.")
+        if len(self.flow_time_beta) != 2 or min(self.flow_time_beta) <= 0:
+            raise ValueError(f"flow_time_beta must be two positive numbers (a, b), got {self.flow_time_beta}.")
         if not 0.0 <= self.tau_min < self.tau_max <= 1.0:
             raise ValueError(f"Need 0 <= tau_min < tau_max <= 1, got {self.tau_min}, {self.tau_max}.")
         if not 0 <= self.rtc_training_max_delay <= self.chunk_size // 2:

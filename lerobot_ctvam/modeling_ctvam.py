@@ -382,7 +382,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.train(was_training)
         backend, why = backend_choice.choose(measured)
         # The chosen backend's graphs stay compiled; the others' go.
-        self._openvino = {p: b for p, b in self._openvino.items() if backend != "torch" and p == PRECISIONS[backend]}
+        self._openvino = {} if backend == "torch" else {PRECISIONS[backend]: self._openvino[PRECISIONS[backend]]}
         logger.info("CT-VAM inference backend (auto): %s%s", why, "".join(f"; not measured: {r}" for r in left_out))
         return backend
 
@@ -405,7 +405,13 @@ class CTVAMPolicy(PreTrainedPolicy):
         obs = self._blank_observation()
         self.model.sample(obs, noise=uniform_noise((1, self.config.chunk_size, self.action_dim)), runtime=self._runtime())
 
-    def _sample(self, stacked: dict[str, Tensor], noise: Tensor | None, join: Join | None = None) -> Tensor:
+    def _starting_point(self, noise: Tensor | None, stacked: dict[str, Tensor]) -> Tensor:
+        """The flow's start: `inference_noise_scale` x the given noise, or x a fresh U[-1, 1] draw."""
+        if noise is None:
+            noise = uniform_noise((stacked[OBS_STATE].shape[0], self.config.chunk_size, self.action_dim))
+        return self.config.inference_noise_scale * noise.to(stacked[OBS_STATE].device)
+
+    def _sample(self, stacked: dict[str, Tensor], noise: Tensor, join: Join | None = None) -> Tensor:
         with self._autocast():
             chunk = self.model.sample(self._observation(stacked), noise=noise, join=join, runtime=self._runtime())
             chunk = chunk.float()
@@ -481,9 +487,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         called = time.perf_counter()
         self.eval()
         stacked = self._remember(batch)
-        if noise is None:
-            noise = uniform_noise((stacked[OBS_STATE].shape[0], self.config.chunk_size, self.action_dim))
-        noise = noise.to(stacked[OBS_STATE].device)
+        noise = self._starting_point(noise, stacked)
         join = join_for(
             inpainting or self._engine_join(), prev_chunk_left_over, noise, inference_delay, execution_horizon,
             self.rtc_processor, self.config.rtc_training_max_delay, pinned,
@@ -505,6 +509,6 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.eval()
         stacked = self._remember(batch)
         if not self._action_queue:
-            chunk = self._sample(stacked, noise)[:, : self.config.n_action_steps]
+            chunk = self._sample(stacked, self._starting_point(noise, stacked))[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
         return self._action_queue.popleft()

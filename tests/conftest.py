@@ -51,6 +51,9 @@ TINY = dict(
     num_action_queries=8,
     chunk_size=8,
     n_action_steps=8,
+    # The paper's sampling from the noise itself (the small preset starts at its mean): the tests compare
+    # chunks sampled from given noise, which a scale of 0 would leave out.
+    inference_noise_scale=1.0,
 )
 
 

@@ -1,6 +1,7 @@
 """ctvam-bench's equal-budget entries, its tables and its docs sections (the runs themselves are benchmarks)."""
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +12,7 @@ from pathlib import Path
 import draccus
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.train import TrainPipelineConfig
 
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_ENV_STATE
@@ -27,7 +29,11 @@ from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
 @pytest.mark.parametrize("entry", [*POLICIES.values(), *ABLATIONS.values(), *RECIPES.values()], ids=lambda e: e.label)
 def test_every_entry_is_a_valid_lerobot_train_policy_flag_set(entry):
-    flags = dict(arg.removeprefix("--policy.").split("=", 1) for arg in entry.policy_args)
+    policy_args = [arg for arg in entry.train_args if arg.startswith("--policy.")]
+    # The rest are lerobot-train's own settings (e.g. --ema.type).
+    train_fields = {f.name for f in dataclasses.fields(TrainPipelineConfig)}
+    assert all(arg.removeprefix("--").split(".")[0] in train_fields for arg in entry.train_args if arg not in policy_args)
+    flags = dict(arg.removeprefix("--policy.").split("=", 1) for arg in policy_args)
     config_class = PreTrainedConfig.get_choice_class(flags.pop("type"))
     parsed = draccus.parse(config_class, args=[f"--{k}={v}" for k, v in flags.items()])
     # Against the entry's preset (CT-VAM's small one), every other flag names a real field and changes it.
@@ -38,10 +44,10 @@ def test_every_entry_is_a_valid_lerobot_train_policy_flag_set(entry):
 
 
 def test_ablations_differ_from_the_default_by_one_switch():
-    default = set(ABLATIONS["tars"].policy_args)
+    default = set(ABLATIONS["tars"].train_args)
     for name, entry in ABLATIONS.items():
         if name != "tars":
-            assert len(set(entry.policy_args) - default) == 1, name
+            assert len(set(entry.train_args) - default) == 1, name
 
 
 def test_table_reports_the_mean_and_range_of_the_draws_and_each_draw_with_its_interval(tmp_path):
@@ -68,11 +74,11 @@ def test_table_reports_the_mean_and_range_of_the_draws_and_each_draw_with_its_in
 
 
 def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is_its_own_row():
-    assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].policy_args)
-    assert POLICIES["ctvam"] == RECIPES["pixels"] and ABLATIONS["tars"].policy_args == RECIPES["pixels"].policy_args
-    assert set(RECIPES["aux"].policy_args) - set(RECIPES["pixels"].policy_args) == {f"--policy.aux_target_key={OBS_ENV_STATE}"}
+    assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].train_args)
+    assert POLICIES["ctvam"] == RECIPES["pixels"] and ABLATIONS["tars"].train_args == RECIPES["pixels"].train_args
+    assert set(RECIPES["aux"].train_args) - set(RECIPES["pixels"].train_args) == {f"--policy.aux_target_key={OBS_ENV_STATE}"}
     for name, entry in RECIPES.items():  # one change a row
-        assert len(set(entry.policy_args) - set(RECIPES["pixels"].policy_args)) == (name != "pixels"), name
+        assert len(set(entry.train_args) - set(RECIPES["pixels"].train_args)) == (name != "pixels"), name
 
 
 def test_bf16_rows_are_left_out_only_where_bf16_matmuls_are_emulated():

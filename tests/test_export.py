@@ -41,7 +41,8 @@ print(json.dumps({"gaps": gaps, "chunk_shape": list(chunk.shape), "torch_missing
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     # A trained-looking normaliser: statistics away from 0 / 1, so that a wrong affine map shows.
-    checkpoint = write_fetch_checkpoint(root / "checkpoint", task="push", n_obs_steps=2)
+    # Half the noise as the flow's start, so that a runner that does not scale it shows.
+    checkpoint = write_fetch_checkpoint(root / "checkpoint", task="push", n_obs_steps=2, inference_noise_scale=0.5)
     stats_file = next(checkpoint.glob("policy_postprocessor*.safetensors"))
     from safetensors.torch import load_file, save_file
 

@@ -37,6 +37,14 @@ def test_flow_time_is_beta_2_2_then_clipped():
     assert clipped.min() == 0.1 and clipped.max() == 0.9  # clipped, not redrawn: the tails pile up at the ends
 
 
+def test_flow_time_follows_the_configured_beta():
+    torch.manual_seed(0)
+    tau = sample_flow_time(20000, 0.0, 1.0, beta=(1.0, 1.5)).sort().values
+    cdf = 1 - (1 - tau) ** 1.5  # Beta(1, 1.5): denser near the noise end
+    empirical = torch.arange(1, len(tau) + 1) / len(tau)
+    assert (empirical - cdf).abs().max() < 0.015  # Beta(2, 2) is 0.12 off
+
+
 def test_masked_loss_ignores_padded_steps_and_dims():
     g = torch.Generator().manual_seed(0)
     pred, target = torch.randn(2, 8, 4, generator=g), torch.randn(2, 8, 4, generator=g)

@@ -16,6 +16,8 @@ TASK = "push the block to the red target"
 def test_a_checkpoint_of_commit_c8c6528_loads_and_samples_the_same_chunks():
     reference = load_file(CHECKPOINT / "reference.safetensors")
     policy = CTVAMPolicy.from_pretrained(CHECKPOINT)
+    # That code started the flow at the noise itself; the small preset now starts at its mean (scale 0).
+    policy.config.inference_noise_scale = 1.0
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(CHECKPOINT))
     observation = {k: v for k, v in reference.items() if k.startswith("observation.")}
     chunk = policy.predict_action_chunk(pre({**observation, "task": [TASK]}), noise=reference["noise"])

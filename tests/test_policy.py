@@ -18,6 +18,7 @@ from conftest import IMAGE, PRIMARY, STATE_DIM, TASKS, TINY, WRIST, tiny_batch, 
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
+from lerobot_ctvam.sampling.flow import uniform_noise
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +118,29 @@ def test_select_action_serves_a_chunk_then_resamples():
     assert len(calls) == 2
     policy.reset()
     assert len(policy._action_queue) == 0
+
+
+@pytest.mark.parametrize("path", ["predict_action_chunk", "select_action", "fci"])
+def test_sampling_starts_at_the_scaled_noise(path):
+    """inference_noise_scale s: every sampling path starts the flow at s x the noise (FCI's overlap path
+    too), and s = 0 gives one chunk per observation whatever the noise."""
+    torch.manual_seed(0)
+    policy = CTVAMPolicy(tiny_config(inference_noise_scale=0.5))
+    batch = tiny_batch(policy.config, batch_size=2)
+    noise = uniform_noise((2, 8, policy.action_dim))
+    leftover = torch.rand(2, 3, policy.action_dim) * 2 - 1
+
+    def chunk(scale: float, noise: torch.Tensor) -> torch.Tensor:
+        policy.config.inference_noise_scale = scale
+        policy.reset()
+        if path == "select_action":
+            return torch.stack([policy.select_action(batch, noise=noise) for _ in range(8)], dim=1)
+        join = dict(prev_chunk_left_over=leftover, inference_delay=3, inpainting="fci") if path == "fci" else {}
+        return policy.predict_action_chunk(batch, noise=noise, **join)
+
+    torch.testing.assert_close(chunk(0.5, noise), chunk(1.0, 0.5 * noise), rtol=0, atol=0)
+    assert not torch.allclose(chunk(0.5, noise), chunk(1.0, noise))
+    torch.testing.assert_close(chunk(0.0, noise), chunk(0.0, -noise), rtol=0, atol=0)
 
 
 def test_camera_key_conventions():

@@ -31,11 +31,11 @@ RANDOM_RESNET = ["--policy.pretrained_backbone_weights=null"]
 @dataclass(frozen=True)
 class Entry:
     label: str
-    policy_args: list[str]
+    train_args: list[str]
 
     @property
     def is_ctvam(self) -> bool:
-        return "--policy.type=ctvam" in self.policy_args
+        return "--policy.type=ctvam" in self.train_args
 
 
 # The main job's recipe from pixels alone (examples/main_job.sh): the small preset (conv stem, no random shift,
@@ -51,6 +51,18 @@ RECIPES = {
     "shift4": Entry("CT-VAM (small), pixels alone, 4 px random shift", [*_PIXELS, "--policy.image_random_shift=4"]),
     # Explicit image coordinates: 16 spatial soft-argmax keypoints per view and tapped layer as dense tokens.
     "keypoints16": Entry("CT-VAM (small), pixels alone, 16 keypoints", [*_PIXELS, "--policy.num_keypoints=16"]),
+    # pi0's flow-time distribution: more training samples near pure noise, where the chunk can come from the
+    # observation alone, so more of the loss's gradient reaches the encoder.
+    "noisy_tau": Entry("CT-VAM (small), pixels alone, flow time Beta(1, 1.5)", [*_PIXELS, "--policy.flow_time_beta=[1.0,1.5]"]),
+    # Diffusion Policy's horizon: a chunk of 16 of which the first 8 execute, so each chunk plans past what
+    # it executes.
+    "chunk16": Entry("CT-VAM (small), pixels alone, chunk 16, 8 executed", [*_PIXELS, "--policy.chunk_size=16"]),
+    # LeRobot's EMA of the weights with Diffusion Policy's warm-up schedule (lerobot-train --ema.type), evaluated
+    # with the averaged weights.
+    "ema": Entry("CT-VAM (small), pixels alone, EMA weights", [*_PIXELS, "--ema.type=warmup"]),
+    # The paper's sampling, from the noise itself, where the small preset now starts at its mean (the same
+    # training: the scale acts at inference only).
+    "noise1": Entry("CT-VAM (small), pixels alone, sampled from U[-1, 1]", [*_PIXELS, "--policy.inference_noise_scale=1.0"]),
 }
 
 # LeRobot's policies with their own optimiser presets and random backbones (GroupNorm in diffusion's ResNet,
@@ -132,7 +144,7 @@ def run_logged(cmd: list[str], log: Path, env: dict[str, str] | None = None) -> 
 def _train_cmd(entry: Entry, budget: Budget, dataset_root: Path, steps: int, seed: int, output_dir: Path, bin_dir: Path,
                log_freq: int = 100, save: bool = True) -> list[str]:
     return [
-        str(bin_dir / "lerobot-train"), *entry.policy_args, "--policy.push_to_hub=false",
+        str(bin_dir / "lerobot-train"), *entry.train_args, "--policy.push_to_hub=false",
         "--policy.device=cpu", f"--dataset.repo_id={budget.dataset_repo_id}",
         f"--dataset.root={dataset_root}", f"--steps={steps}",
         f"--batch_size={budget.batch_size}", f"--seed={seed}", "--num_workers=1",
@@ -211,13 +223,16 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Pat
         # CT-VAM samples in fp32 eager torch here, whatever its default backend would choose on this CPU
         # (bf16 moves the actions), so that every draw is evaluated the same way.
         fp32 = ["--policy.inference_backend=torch"] if entry.is_ctvam else []
+        # EMA runs save the averaged weights beside the live ones; LeRobot evaluates and pushes those.
+        last = draw / "train/checkpoints/last"
+        weights = last / "pretrained_model_ema" if (last / "pretrained_model_ema").is_dir() else last / "pretrained_model"
         for seed_set, first_seed in budget.eval_seeds.items():
             eval_info = draw / f"eval_{seed_set}" / "eval_info.json"
             if not eval_info.exists():
                 shutil.rmtree(eval_info.parent, ignore_errors=True)
                 run_logged(
                     [
-                        str(bin_dir / "lerobot-eval"), f"--policy.path={draw / 'train/checkpoints/last/pretrained_model'}",
+                        str(bin_dir / "lerobot-eval"), f"--policy.path={weights}",
                         *fp32, "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
                         "--eval.batch_size=1", f"--seed={first_seed}", f"--output_dir={eval_info.parent}",
                     ],

@@ -72,7 +72,8 @@ def export_policy(policy_path: Path, output: Path) -> Path:
     spec = {
         "camera_keys": cameras, "state_key": OBS_STATE, "tasks": list(config.tasks), "image_size": size,
         "n_obs_steps": t, "chunk_size": config.chunk_size, "action_dim": policy.action_dim,
-        "num_inference_steps": config.num_inference_steps, "inpainting": config.inpainting, "affine": affine,
+        "num_inference_steps": config.num_inference_steps,
+        "inference_noise_scale": config.inference_noise_scale, "inpainting": config.inpainting, "affine": affine,
         "source": str(policy_path),
     }  # fmt: skip
     (output / "ctvam_export.json").write_text(json.dumps(spec, indent=1))

@@ -55,6 +55,7 @@ class CTVAMRunner:
         self.chunk_size: int = spec["chunk_size"]
         self.action_dim: int = spec["action_dim"]
         self.num_steps: int = spec["num_inference_steps"]
+        self.noise_scale: float = spec["inference_noise_scale"]
         self.default_join: str = spec["inpainting"] if spec["inpainting"] in JOINS else "fci"
         self._affine = {key: (np.asarray(c, np.float32), np.asarray(s, np.float32)) for key, (c, s) in spec["affine"].items()}
         self._history = {key: deque(maxlen=spec["n_obs_steps"]) for key in (*self.camera_keys, self.state_key)}
@@ -128,7 +129,8 @@ class CTVAMRunner:
         leftover: the executing chunk's actions not yet executed (robot units, as this method returned
             them), index 0 for this observation's step. pinned: how many of them execute while this chunk
             is computed (default: all); the new chunk starts with exactly those ("fci", "hard").
-        noise: (H, action_dim) in [-1, 1], the flow's starting point (default: drawn from `rng`)."""
+        noise: (H, action_dim) in [-1, 1], scaled by the checkpoint's `inference_noise_scale` into the
+            flow's starting point (default: drawn from `rng`)."""
         join = join or self.default_join
         if join not in JOINS:
             raise ValueError(f"Unknown join {join!r}; this runner has {list(JOINS)}.")
@@ -138,6 +140,7 @@ class CTVAMRunner:
         noise = np.asarray(noise, dtype=np.float32)
         if noise.shape != shape:
             raise ValueError(f"noise has shape {noise.shape}; expected {shape}.")
+        noise = self.noise_scale * noise
         memory = list(self._encoder(self._encoder_inputs(observation, task)).values())
         overlap = None
         if leftover is not None and join != "none" and len(leftover):

@@ -213,7 +213,9 @@ class CTVAM(nn.Module):
         their own flow time 1 and are left out of the loss: the model learns to continue an executed prefix.
         Returns (loss, the perception MSE or None)."""
         noise = uniform_noise(actions.shape, device=actions.device, dtype=actions.dtype)
-        tau = sample_flow_time(actions.shape[0], self.config.tau_min, self.config.tau_max, device=actions.device)
+        tau = sample_flow_time(
+            actions.shape[0], self.config.tau_min, self.config.tau_max, actions.device, tuple(self.config.flow_time_beta)
+        )
         mask = torch.ones_like(actions, dtype=torch.bool)
         if self.config.rtc_training_max_delay:
             prefix_length = sample_prefix_length(actions.shape[0], self.config.rtc_training_max_delay, actions.device)

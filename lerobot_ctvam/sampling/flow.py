@@ -18,9 +18,11 @@ def uniform_noise(shape: tuple[int, ...], device=None, dtype=torch.float32, gene
     return torch.rand(shape, device=device, dtype=dtype, generator=generator) * 2 - 1
 
 
-def sample_flow_time(batch_size: int, tau_min: float, tau_max: float, device=None) -> Tensor:
-    """tau ~ Beta(2, 2), clipped to [tau_min, tau_max]; shape (B,)."""
-    beta = torch.distributions.Beta(torch.tensor(2.0, device=device), torch.tensor(2.0, device=device))
+def sample_flow_time(
+    batch_size: int, tau_min: float, tau_max: float, device=None, beta: tuple[float, float] = (2.0, 2.0)
+) -> Tensor:
+    """tau ~ Beta(a, b) (the paper's (2, 2)), clipped to [tau_min, tau_max]; shape (B,)."""
+    beta = torch.distributions.Beta(torch.tensor(beta[0], device=device), torch.tensor(beta[1], device=device))
     return beta.sample((batch_size,)).clamp(tau_min, tau_max)
 
 
