@@ -54,9 +54,6 @@ RECIPES = {
     # pi0's flow-time distribution: more training samples near pure noise, where the chunk can come from the
     # observation alone, so more of the loss's gradient reaches the encoder.
     "noisy_tau": Entry("CT-VAM (small), pixels alone, flow time Beta(1, 1.5)", [*_PIXELS, "--policy.flow_time_beta=[1.0,1.5]"]),
-    # Diffusion Policy's horizon: a chunk of 16 of which the first 8 execute, so each chunk plans past what
-    # it executes.
-    "chunk16": Entry("CT-VAM (small), pixels alone, chunk 16, 8 executed", [*_PIXELS, "--policy.chunk_size=16"]),
     # LeRobot's EMA of the weights with Diffusion Policy's warm-up schedule (lerobot-train --ema.type), evaluated
     # with the averaged weights.
     "ema": Entry("CT-VAM (small), pixels alone, EMA weights", [*_PIXELS, "--ema.type=warmup"]),
