@@ -3,6 +3,7 @@
 import atexit
 import os
 import shutil
+import signal
 import tempfile
 from pathlib import Path
 
@@ -55,6 +56,13 @@ TINY = dict(
     # chunks sampled from given noise, which a scale of 0 would leave out.
     inference_noise_scale=1.0,
 )
+
+
+def default_sigint() -> None:
+    """A child of a process that ignores SIGINT (a CI runner, a background shell) inherits the ignore, and
+    Python then leaves it ignored: give the child the default, as a terminal would, so that Ctrl-C (SIGINT)
+    reaches it (a subprocess preexec_fn)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def tiny_config(cameras=(PRIMARY, WRIST), **overrides) -> CTVAMConfig:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import tiny_batch, tiny_config
+from conftest import default_sigint, tiny_batch, tiny_config
 
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.runtime.async_queue import AsyncChunkQueue
@@ -139,7 +139,7 @@ def test_a_process_with_a_stuck_inference_exits_on_sigint(how, returncode):
     child = subprocess.Popen(
         [sys.executable, "-c", CHILD.format(tests=str(TESTS)), how],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        env={**os.environ, "OMP_NUM_THREADS": "1"}, preexec_fn=default_sigint,
     )  # fmt: skip
     try:
         assert child.stdout.readline().strip() == "waiting"

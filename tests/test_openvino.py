@@ -10,7 +10,7 @@ from lerobot.configs.policies import PreTrainedConfig
 
 ov = pytest.importorskip("openvino", reason="the [openvino] extra: pip install 'lerobot_policy_ctvam[openvino]'")
 
-from conftest import PRIMARY, tiny_batch, tiny_config
+from conftest import PRIMARY, default_sigint, tiny_batch, tiny_config
 from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, cpu_capabilities, graph_cache_root
@@ -227,5 +227,7 @@ def test_a_signal_after_the_graphs_are_released_is_a_keyboard_interrupt_not_a_cr
     found when it goes: Cores released in the order they were made left the thread on a freed stack, and
     the next signal killed the process with SIGSEGV instead of raising KeyboardInterrupt."""
     child = INTERRUPTED_AFTER_OPENVINO.format(tests=str(Path(__file__).parent))
-    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=240)
+    done = subprocess.run(
+        [sys.executable, "-c", child], capture_output=True, text=True, timeout=240, preexec_fn=default_sigint
+    )
     assert done.returncode == 0 and "interrupted" in done.stdout, (done.returncode, done.stderr[-2000:])

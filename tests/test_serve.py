@@ -18,7 +18,7 @@ from lerobot.policies import QueueSnapshot, RTCConfig
 from lerobot.remote_inference import ExecutionConfig, ModelConfig, ProtocolError, RemoteClient, ServerConfig, load_deployment
 from lerobot.transport import ZenohConfig
 
-from conftest import write_fetch_checkpoint
+from conftest import default_sigint, write_fetch_checkpoint
 from lerobot_ctvam.bench.delays import free_port
 from lerobot_ctvam.envs.fetch_sim import ACTION_FEATURE as ACTION
 from lerobot_ctvam.envs.fetch_sim import ROBOT_ACTION_NAMES, ROBOT_STATE_NAMES, SEMANTICS, observation_features
@@ -42,12 +42,6 @@ def server_config(checkpoint: Path, features: list[FeatureSpec]) -> ServerConfig
         execution=ExecutionConfig(supported_modes=["chunk", "rtc_guided"], action_fps=FPS, rtc=RTCConfig(execution_horizon=8)),
         zenoh=ZenohConfig(listen_endpoints=["tcp/127.0.0.1:7447"]), features=features, action_feature=ACTION,
     )  # fmt: skip
-
-
-def default_sigint() -> None:
-    """A child of a process that ignores SIGINT (a CI runner, a background shell) inherits the ignore: give it
-    the default, as a terminal would, so that Ctrl-C (SIGINT) stops the server."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 @pytest.fixture(scope="module")
