@@ -74,7 +74,7 @@ PRESETS: dict[str, dict] = {
         n_fusion_blocks=1,
         image_random_shift=0,
         # Sampling from the noise's mean: on the main job's validation seeds, three training draws reached,
-        # pushed and picked more often so than from U[-1, 1] in eight of nine pairs (docs/main_job.md, "Sampling").
+        # pushed and picked more often than from U[-1, 1] in eight of nine pairs (docs/main_job.md, "Sampling").
         inference_noise_scale=0.0,
         # A model this small, trained from scratch, learns push twice as well in the main job's 6000 steps
         # at 1e-3 as at 3e-4 (docs/main_job.md, "The learning rate").
