@@ -130,6 +130,12 @@ class CTVAMConfig(PreTrainedConfig):
             perception head's), taken out of `input_features` when the policy is built: a training target,
             never an input. Not set by hand.
         aux_loss_weight: weight of the auxiliary MSE (on the normalised target) in the training loss.
+        plan_target_horizon: H_p, a multiple of chunk_size above it: the perception head learns, in training
+            only, where the demonstration goes after the chunk: its actions from chunk_size to H_p, as means
+            over windows of chunk_size actions (windows past the episode's end left out). A target every
+            LeRobot dataset has, from its own actions; it asks the encoder where the things the motion
+            heads for are. Its prediction joins the dense stream as aux_target_key's does (the two are
+            exclusive). 0 disables it.
         attention: "tars" (per-stream K/V and softmax, gated sum), "shared_softmax" (per-stream K/V, one
             softmax over all streams, VLA-Adapter style) or "plain" (one K/V projection and one softmax
             over all tokens: a flow-matching transformer without TARS).
@@ -230,6 +236,7 @@ class CTVAMConfig(PreTrainedConfig):
     aux_target_key: str | None = None
     aux_target_feature: PolicyFeature | None = None
     aux_loss_weight: float = 1.0
+    plan_target_horizon: int = 0
     attention: Literal["tars", "shared_softmax", "plain"] = "tars"
     num_action_queries: int = 32
     learnable_action_queries: bool = True
@@ -305,6 +312,15 @@ class CTVAMConfig(PreTrainedConfig):
                 f"image_random_shift must be in [0, image_size / 2) = [0, {self.image_size // 2}), "
                 f"got {self.image_random_shift}."
             )
+        if self.plan_target_horizon and (
+            self.plan_target_horizon <= self.chunk_size or self.plan_target_horizon % self.chunk_size
+        ):
+            raise ValueError(
+                f"plan_target_horizon must be 0 or a multiple of chunk_size ({self.chunk_size}) above it, got "
+                f"{self.plan_target_horizon}."
+            )
+        if self.plan_target_horizon and self.aux_target_key is not None:
+            raise ValueError("plan_target_horizon and aux_target_key both need the perception head: set one of them.")
         if self.num_action_queries < 1:
             raise ValueError(f"num_action_queries must be >= 1, got {self.num_action_queries}.")
         if not 0.0 <= self.inference_noise_scale <= 1.0:
@@ -472,7 +488,13 @@ class CTVAMConfig(PreTrainedConfig):
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.chunk_size))
+        return list(range(max(self.chunk_size, self.plan_target_horizon)))
+
+    @property
+    def plan_target_dim(self) -> int:
+        """Size of the plan target: one mean action per window of chunk_size after the chunk."""
+        windows = max(self.plan_target_horizon - self.chunk_size, 0) // self.chunk_size
+        return windows * self.action_feature.shape[0]
 
     @property
     def reward_delta_indices(self) -> None:

@@ -23,7 +23,7 @@ from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest_of, fingerprint_of
 from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.sampling.inpainting import Inpainting, Join, join_for
-from lerobot_ctvam.nn.model import CTVAM, Observation
+from lerobot_ctvam.nn.model import CTVAM, Observation, plan_target
 from lerobot_ctvam.runtime import backend_choice
 from lerobot_ctvam.runtime.openvino_backend import PRECISIONS, OpenVINOCTVAM, cpu_capabilities, graph_cache_root
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID, check_saved_processors
@@ -84,7 +84,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         self.wrist_key = None if wrist_key == self.primary_key else wrist_key
         self.state_dim = config.robot_state_feature.shape[0]
         self.action_dim = config.action_feature.shape[0]
-        aux_dim = config.aux_target_feature.shape[0] if config.aux_target_key else 0
+        aux_dim = config.aux_target_feature.shape[0] if config.aux_target_key else config.plan_target_dim
         self.model = CTVAM(
             config,
             self.state_dim,
@@ -286,13 +286,17 @@ class CTVAMPolicy(PreTrainedPolicy):
             cameras = [k for k in (self.primary_key, self.wrist_key) if k is not None]
             batch = {**batch, **{k: random_shift(batch[k], self.config.image_random_shift) for k in cameras}}
         obs = self._observation(batch)
-        actions = batch[ACTION]
-        if actions.shape[1:] != (self.config.chunk_size, self.action_dim):
-            raise ValueError(
-                f"'{ACTION}' has shape {tuple(actions.shape)}; expected (B, {self.config.chunk_size}, {self.action_dim})."
-            )
+        actions, is_pad = batch[ACTION], batch.get("action_is_pad")
+        horizon = len(self.config.action_delta_indices)
+        if actions.shape[1:] != (horizon, self.action_dim):
+            raise ValueError(f"'{ACTION}' has shape {tuple(actions.shape)}; expected (B, {horizon}, {self.action_dim}).")
         aux_target = self._aux_target(batch) if self.config.aux_target_key else None
-        loss, aux = self.model.loss(obs, actions, batch.get("action_is_pad"), reduction=reduction, aux_target=aux_target)
+        aux_mask = None
+        if self.config.plan_target_horizon:  # the chunk is learned by the flow, what follows by the perception head
+            h = self.config.chunk_size
+            aux_target, aux_mask = plan_target(actions[:, h:], None if is_pad is None else is_pad[:, h:], h)
+            actions, is_pad = actions[:, :h], None if is_pad is None else is_pad[:, :h]
+        loss, aux = self.model.loss(obs, actions, is_pad, reduction=reduction, aux_target=aux_target, aux_mask=aux_mask)
         info = {"loss": loss.detach().mean().item(), **self.model.gate_values()}
         if aux is not None:
             info["aux_mse"] = aux.detach().mean().item()

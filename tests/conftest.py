@@ -84,8 +84,9 @@ def tiny_batch(config: CTVAMConfig, batch_size: int = 3, seed: int = 0) -> dict[
         for key in config.image_features
     }
     batch[OBS_STATE] = torch.randn(batch_size, *time, STATE_DIM, generator=g)
-    batch[ACTION] = torch.rand(batch_size, config.chunk_size, ACTION_DIM, generator=g) * 2 - 1
-    batch["action_is_pad"] = torch.zeros(batch_size, config.chunk_size, dtype=torch.bool)
+    horizon = len(config.action_delta_indices)  # the chunk, and the plan target's actions after it
+    batch[ACTION] = torch.rand(batch_size, horizon, ACTION_DIM, generator=g) * 2 - 1
+    batch["action_is_pad"] = torch.zeros(batch_size, horizon, dtype=torch.bool)
     batch["observation.task_id"] = torch.arange(batch_size) % len(config.tasks)
     return batch
 

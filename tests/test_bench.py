@@ -11,6 +11,7 @@ from pathlib import Path
 
 import draccus
 import pytest
+import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 
@@ -21,7 +22,7 @@ from lerobot_ctvam.bench import learning_curve, publish
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, RECIPES, Budget, step_seconds, table, training_dataset
 from lerobot_ctvam.bench.delays import served_checkpoint
-from lerobot_ctvam.bench.latency import bf16_emulated
+from lerobot_ctvam.bench.latency import bf16_emulated, matmul_peak, openvino_matmul_gflops, torch_matmul_gflops
 from lerobot_ctvam.bench.plots import plot_latency, plot_success
 from lerobot_ctvam.envs.record import RecordConfig, record
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
@@ -85,6 +86,14 @@ def test_bf16_rows_are_left_out_only_where_bf16_matmuls_are_emulated():
     assert "1.3 GFLOP/s" in bf16_emulated(177.0, 1.3)  # AVX2 only: a bf16 chunk would take minutes
     assert bf16_emulated(129.0, 35.0) is None  # AVX-512 without BF16: slower than fp32, still measured
     assert bf16_emulated(334.0, 1394.0) is None  # AMX
+
+
+def test_the_matmul_peak_is_the_faster_of_torch_and_openvino():
+    torch_gflops, _ = torch_matmul_gflops(torch.float32, 128, 3, 10.0)
+    openvino_gflops = openvino_matmul_gflops("f32", 128, 3)
+    peak, by = matmul_peak(torch.float32, sizes=(128,), repeats=3)
+    assert openvino_gflops > 0 and torch_gflops > 0 and peak > 0
+    assert by in ("torch, 128 x 128", "OpenVINO, 128 x 128")  # which library ran the fastest one
 
 
 def test_step_seconds_reads_the_last_logged_interval():

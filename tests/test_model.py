@@ -3,14 +3,15 @@
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.utils.constants import OBS_ENV_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
-from conftest import tiny_batch, tiny_config
+from conftest import TINY, tiny_batch, tiny_config
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.sampling.flow import euler_sample
 from lerobot_ctvam.nn.fusion import WristQueryFusion
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.nn.model import plan_target
 from lerobot_ctvam.cli.params import count_parameters, libero_shaped_config
 
 
@@ -229,6 +230,46 @@ def test_perception_head_learns_its_target_and_runs_without_it():
 def test_aux_target_must_be_a_dataset_vector():
     with pytest.raises(ValueError, match="aux_target_key"):
         CTVAMPolicy(tiny_config(aux_target_key=OBS_ENV_STATE))
+
+
+def test_plan_target_is_the_mean_action_of_each_window_with_windows_past_the_end_left_out():
+    actions = torch.arange(2 * 8 * 2, dtype=torch.float32).view(2, 8, 2)  # 2 samples, 2 windows of 4
+    is_pad = torch.zeros(2, 8, dtype=torch.bool)
+    is_pad[0, 6:] = True  # sample 0 ends inside its second window, sample 1 before it
+    is_pad[1, 4:] = True
+    target, keep = plan_target(actions, is_pad, window=4)
+    assert target.shape == keep.shape == (2, 4)
+    assert target[0].tolist() == [3.0, 4.0, 9.0, 10.0]  # rows 0-3, then rows 4-5 only
+    assert target[1, :2].tolist() == [19.0, 20.0] and keep[1].tolist() == [True, True, False, False]
+    assert keep[0].all()
+
+
+def test_the_plan_target_comes_from_the_actions_after_the_chunk_and_the_flow_from_the_chunk():
+    policy = CTVAMPolicy(tiny_config(plan_target_horizon=3 * TINY["chunk_size"]))
+    chunk = policy.config.chunk_size
+    batch = tiny_batch(policy.config, batch_size=4)
+    assert batch[ACTION].shape[1] == 3 * chunk and policy.model.perception is not None
+    later = {**batch, ACTION: batch[ACTION].clone()}
+    later[ACTION][:, chunk:] += 0.5  # another plan after the same chunk
+    losses = []
+    for b in (batch, later):
+        torch.manual_seed(1)  # the same noise and flow times
+        loss, info = policy(b)
+        losses.append((loss.item() - info["aux_mse"], info["aux_mse"]))
+    assert losses[0][0] == pytest.approx(losses[1][0], abs=1e-6) and losses[0][1] != pytest.approx(losses[1][1])
+    with pytest.raises(ValueError, match=f"expected \\(B, {3 * chunk}, "):
+        policy({**batch, ACTION: batch[ACTION][:, :chunk]})
+
+
+@pytest.mark.parametrize("horizon", [4, 12])
+def test_plan_target_horizon_must_be_a_multiple_of_the_chunk_above_it(horizon):
+    with pytest.raises(ValueError, match="plan_target_horizon"):
+        tiny_config(chunk_size=8, plan_target_horizon=horizon)
+
+
+def test_plan_target_and_aux_target_are_exclusive():
+    with pytest.raises(ValueError, match="set one of them"):
+        tiny_config(plan_target_horizon=16, chunk_size=8, aux_target_key=OBS_ENV_STATE)
 
 
 def test_fusing_only_the_wrist_patches_gives_the_fused_patches_of_all_tokens():

@@ -13,6 +13,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from unittest import mock
 
+import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_policy_config
@@ -28,6 +29,7 @@ from tqdm import tqdm
 from lerobot_ctvam.bench.plots import plot_latency
 from lerobot_ctvam.configuration_ctvam import LIBERO_PRIMARY_KEY, LIBERO_WRIST_KEY
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID
+from lerobot_ctvam.runtime.openvino_backend import cpu_capabilities, openvino_core
 from lerobot_ctvam.sampling.flow import euler_sample, uniform_noise
 
 STATE_DIM, ACTION_DIM, N_TASKS = 8, 7, 10
@@ -133,15 +135,46 @@ def flops_of(fn: Callable) -> int:
     return counter.get_total_flops()
 
 
-def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10, budget_s: float = 10.0) -> tuple[float, int]:
-    """(GFLOP/s, size) of an n x n matmul on this machine, measured now; at 512 x 512 where this dtype is
-    so slow (bf16 emulated on a CPU without bf16 units: about 1 GFLOP/s) that n x n would take minutes."""
+def torch_matmul_gflops(dtype: torch.dtype, n: int, repeats: int, budget_s: float) -> tuple[float, int]:
+    """(GFLOP/s, size) of torch's n x n matmul; at 512 x 512 where this dtype is so slow (bf16 emulated on a
+    CPU without bf16 units: about 1 GFLOP/s) that n x n would take minutes."""
     small = torch.randn(512, 512, dtype=dtype)
     if min(timed(lambda: small @ small, 2)) * (n / 512) ** 3 * (repeats + 1) > budget_s:
         n = 512
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    best = min(timed(lambda: a @ b, repeats))
-    return 2 * n**3 / best / 1e9, n
+    return 2 * n**3 / min(timed(lambda: a @ b, repeats)) / 1e9, n
+
+
+def openvino_matmul_gflops(precision: str, n: int, repeats: int) -> float | None:
+    """GFLOP/s of an n x n MatMul graph compiled by OpenVINO's CPU plugin at `precision` ("f32", "bf16"), with
+    the threads the backend gives it; None where OpenVINO is missing or would not run that precision (it
+    runs a bf16 hint in fp32 on a CPU without bf16 units)."""
+    capabilities = cpu_capabilities()
+    if capabilities is None or (precision == "bf16" and "BF16" not in capabilities):
+        return None
+    from openvino import Model, opset13
+
+    x = opset13.parameter([n, n], np.float32)
+    graph = Model([opset13.matmul(x, opset13.constant(np.random.rand(n, n).astype(np.float32)), False, False)], [x])
+    properties = {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": torch.get_num_threads()}
+    request = openvino_core().compile_model(graph, "CPU", properties).create_infer_request()
+    inputs = [np.random.rand(n, n).astype(np.float32)]
+    return 2 * n**3 / min(timed(lambda: request.infer(inputs), repeats)) / 1e9
+
+
+def matmul_peak(dtype: torch.dtype, sizes: tuple[int, ...] = (1024, 2048), repeats: int = 10, budget_s: float = 10.0) -> tuple[float, str]:
+    """The fastest square matmul at `dtype` this machine runs now, in GFLOP/s, and what ran it: torch's or
+    OpenVINO's at each size, whichever is fastest (on a Zen 4 EPYC torch's fp32 matmul ran at half
+    OpenVINO's rate, so a torch-only peak put OpenVINO's chunk above 100% of it)."""
+    precision = "bf16" if dtype == torch.bfloat16 else "f32"
+    measured = []
+    for n in sizes:
+        gflops, size = torch_matmul_gflops(dtype, n, repeats, budget_s)
+        measured.append((gflops, f"torch, {size} x {size}"))
+        gflops = openvino_matmul_gflops(precision, n, repeats)
+        if gflops is not None:
+            measured.append((gflops, f"OpenVINO, {n} x {n}"))
+    return max(measured)
 
 
 def bf16_emulated(peak32: float, peak16: float) -> str | None:
@@ -229,11 +262,11 @@ def cached_latency_row(name: str, image: int, repeats: int, spawn) -> dict:
 
 
 def bench_latency(repeats: int, img_dir: Path) -> str:
-    (peak32, n32), (peak16, n16) = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    (peak32, by32), (peak16, by16) = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     no_bf16 = bf16_emulated(peak32, peak16)
     lines = [
-        f"Matmul peak measured in the same run: fp32 {peak32:.0f} GFLOP/s ({n32} x {n32}), bf16 {peak16:.1f} "
-        f"GFLOP/s ({n16} x {n16}).",
+        f"Matmul peak measured in the same run (the faster of torch and OpenVINO): fp32 {peak32:.0f} GFLOP/s "
+        f"({by32}), bf16 {peak16:.1f} GFLOP/s ({by16}).",
         "Each row runs in a fresh process: start-up is building the policy plus its first chunk (OpenVINO's",
         "conversion and compilation included), peak RSS that process's. OpenVINO rows run twice, each in a",
         "fresh process: a cold start that converts the graphs and saves them, then one that compiles the saved",
@@ -299,7 +332,8 @@ def bench_train_throughput(batch_size: int, repeats: int) -> str:
         "| policy | images | trainable params | s/step (median) | samples/s |",
         "|---|---|---|---|---|",
     ]
-    (peak32, _), (peak16, _) = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    # Training runs in torch: its own matmul rates say whether bf16 is emulated.
+    (peak32, _), (peak16, _) = torch_matmul_gflops(torch.float32, 2048, 10, 10.0), torch_matmul_gflops(torch.bfloat16, 2048, 10, 10.0)
     no_bf16 = bf16_emulated(peak32, peak16)
     with tempfile.TemporaryDirectory() as tmp:
         for name, image in tqdm(THROUGHPUT_ROWS, desc="train throughput"):

@@ -81,6 +81,18 @@ class PerceptionHead(nn.Module):
         return prediction, self.token(prediction)[:, None]
 
 
+def plan_target(actions: Tensor, is_pad: Tensor | None, window: int) -> tuple[Tensor, Tensor]:
+    """The mean action of each window of `window` actions in (B, n x window, d_a), and which of them
+    hold a real action (windows wholly past the episode's end are left out): both (B, n x d_a)."""
+    b, length, d = actions.shape
+    real = torch.ones(b, length, dtype=torch.bool, device=actions.device) if is_pad is None else ~is_pad
+    weights = real.view(b, length // window, window, 1).to(actions.dtype)
+    total = (actions.view(b, length // window, window, d) * weights).sum(2)
+    count = weights.sum(2)
+    mean = total / count.clamp_min(1)
+    return mean.flatten(1), (count > 0).expand(-1, -1, d).flatten(1)
+
+
 class KeypointTokens(nn.Module):
     """Spatial soft-argmax keypoints (Diffusion Policy's readout of its ResNet) as dense-stream tokens.
 
@@ -206,9 +218,11 @@ class CTVAM(nn.Module):
         action_is_pad: Tensor | None,
         reduction: str = "mean",
         aux_target: Tensor | None = None,
+        aux_mask: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """Rectified-flow loss for normalised actions (B, H, d_a) (eq. appendix_rf_loss), padding masked if
-        configured; plus aux_loss_weight x the perception head's MSE to aux_target (B, d_t) when it has one.
+        configured; plus aux_loss_weight x the perception head's MSE to aux_target (B, d_t) when it has one,
+        over the entries aux_mask (B, d_t) keeps (None: all).
         With rtc_training_max_delay = m > 0, the first d ~ U{0..m} actions of each sample enter clean at
         their own flow time 1 and are left out of the loss: the model learns to continue an executed prefix.
         Returns (loss, the perception MSE or None)."""
@@ -228,7 +242,8 @@ class CTVAM(nn.Module):
         loss = masked_mse(pred, velocity_target(noise, actions), mask, reduction)
         if perceived is None:
             return loss, None
-        aux = masked_mse(perceived, aux_target, torch.ones_like(aux_target, dtype=torch.bool), reduction)
+        keep = torch.ones_like(aux_target, dtype=torch.bool) if aux_mask is None else aux_mask
+        aux = masked_mse(perceived, aux_target, keep, reduction)
         return loss + self.config.aux_loss_weight * aux, aux
 
     def sample(
