@@ -10,10 +10,14 @@ STEPS="${CTVAM_STEPS:-5500}"          # about 15 minutes of training on a 2-core
 LR="${CTVAM_LR:-1e-3}"                # the small preset's
 EPISODES="${CTVAM_EPISODES:-200}"     # demonstrations: push 3x, pick_and_place 2x, reach 4x (short episodes)
 EVAL_EPISODES="${CTVAM_EVAL_EPISODES:-50}"
+PLAN="${CTVAM_PLAN:-40}"              # the plan target's horizon in steps, a multiple of the chunk's 8 (0: off)
 # CTVAM_AUX=1: the encoder also learns to predict the block and goal positions the simulator recorded, a
 # training-only target a real robot's dataset does not have (docs/main_job.md, "The auxiliary target").
+# It takes the encoder's perception head in place of the plan target (the two are exclusive).
 AUX_ARGS=()
-if [[ "${CTVAM_AUX:-0}" == 1 ]]; then AUX_ARGS=(--policy.aux_target_key=observation.environment_state); fi
+if [[ "${CTVAM_AUX:-0}" == 1 ]]; then AUX_ARGS=(--policy.aux_target_key=observation.environment_state); PLAN=0; fi
+TARGET="${AUX_ARGS[*]:-pixels alone}"
+if [[ "$PLAN" != 0 ]]; then TARGET="pixels alone, plan target to $PLAN steps"; fi
 
 bash examples/setup_venv.sh
 BIN="${CTVAM_VENV:-$HOME/.venvs/ctvam}/bin"
@@ -35,17 +39,20 @@ echo "== [1/3] recording expert episodes: reach $((4 * EPISODES)), push $((3 * E
     --episodes="{reach: $((4 * EPISODES)), pick_and_place: $((2 * EPISODES))}" \
     --positions=true --repo_id=local/fetch_mt --root="$OUT/data" --seed=0 --overwrite=true --num_workers=3
 
-echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR, ${AUX_ARGS[*]:-pixels alone}) -> $OUT/train"
+echo "== [2/3] training CT-VAM (small preset, $STEPS steps at lr $LR, $TARGET) -> $OUT/train"
 # Two torch threads and one data-loader worker: LeRobot 0.7 reads an action chunk's rows without decoding
 # their camera frames, so the loader needs a fraction of a core (docs/benchmarks.md, b).
-# The policy learns from what any LeRobot dataset has: the two cameras, the state and the task. The small
-# preset's convolutional stem and no random shift let the encoder place the block precisely (docs/results.md,
-# rows 2-3). The preset's lr 1e-3 for 5500 steps (docs/results.md, rows 7 and 15).
+# The policy learns from what any LeRobot dataset has: the two cameras, the state, the task and the actions.
+# Its encoder also learns where the demonstration goes after the chunk (the mean action of each window of 8
+# up to 40 steps ahead, --policy.plan_target_horizon): push 26.7 -> 66.0 on the test seeds, three draws
+# (docs/main_job.md). The small preset's convolutional stem and no random shift let the encoder place the
+# block precisely (docs/results.md, rows 2-3). The preset's lr 1e-3 for 5500 steps (rows 7 and 15).
 # A checkpoint every quarter for the learning curve. glibc's malloc keeps freed memory instead of handing it
 # back to the kernel and faulting it in again at every step (docs/benchmarks.md, b).
 GLIBC_TUNABLES=glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=4294967296 \
 OMP_NUM_THREADS=2 "$BIN/lerobot-train" --policy.type=ctvam --policy.preset=small --policy.push_to_hub=false \
     "${AUX_ARGS[@]}" --policy.optimizer_lr="$LR" --policy.optimizer_lr_backbone="$LR" \
+    --policy.plan_target_horizon="$PLAN" \
     --dataset.repo_id=local/fetch_mt --dataset.root="$OUT/data" \
     --steps="$STEPS" --batch_size=16 --num_workers=1 --log_freq=100 --save_freq="$((STEPS / 4))" \
     --output_dir="$OUT/train" --trackio.enable=false 2>&1 | tee "$OUT/train.log" | stdbuf -oL tr '\r' '\n' \

@@ -76,7 +76,7 @@ def test_table_reports_the_mean_and_range_of_the_draws_and_each_draw_with_its_in
 
 def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is_its_own_row():
     assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].train_args)
-    assert POLICIES["ctvam"] == RECIPES["pixels"] and ABLATIONS["tars"].train_args == RECIPES["pixels"].train_args
+    assert POLICIES["ctvam"] == RECIPES["plan40"] and ABLATIONS["tars"].train_args == RECIPES["pixels"].train_args
     assert set(RECIPES["aux"].train_args) - set(RECIPES["pixels"].train_args) == {f"--policy.aux_target_key={OBS_ENV_STATE}"}
     for name, entry in RECIPES.items():  # one change a row
         assert len(set(entry.train_args) - set(RECIPES["pixels"].train_args)) == (name != "pixels"), name

@@ -38,9 +38,9 @@ class Entry:
         return "--policy.type=ctvam" in self.train_args
 
 
-# The main job's recipe from pixels alone (examples/main_job.sh): the small preset (conv stem, no random shift,
-# lr 1e-3) on the cameras, the state and the task, what any LeRobot dataset has. Each other recipe is one
-# change against it, kept as a row whether or not it helped.
+# Pixels alone: the small preset (conv stem, no random shift, lr 1e-3) on the cameras, the state and the task,
+# what any LeRobot dataset has. Each other recipe is one change against it, kept as a row whether or not it
+# helped; the main job's (examples/main_job.sh) is plan40.
 _PIXELS = ["--policy.type=ctvam", "--policy.preset=small"]
 RECIPES = {
     "pixels": Entry("CT-VAM (small), pixels alone", _PIXELS),
@@ -77,7 +77,7 @@ RECIPES = {
 # the paper compares. No entry augments its images (CT-VAM's recipe has no random shift; diffusion's
 # random crop is off by default).
 POLICIES = {
-    "ctvam": RECIPES["pixels"],
+    "ctvam": RECIPES["plan40"],
     "ctvam_aux": RECIPES["aux"],
     "diffusion": Entry(
         "Diffusion",
