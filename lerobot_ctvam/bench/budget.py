@@ -60,11 +60,11 @@ RECIPES = {
     # The paper's sampling, from the noise itself, where the small preset now starts at its mean (the same
     # training: the scale acts at inference only).
     "noise1": Entry("CT-VAM (small), pixels alone, sampled from U[-1, 1]", [*_PIXELS, "--policy.inference_noise_scale=1.0"]),
-    # A chunk of 16 of which 8 run (n_action_steps stays 8): each chunk says where the motion goes beyond what
-    # runs, and the engines' joins keep 8 or more actions at delays of 6 and 8, where a chunk of 8 runs dry.
     # A target from the demonstrations' own actions in place of the sim's positions: the mean action of each
     # window of 8 over the 32 steps after the chunk (where the arm goes next: to the block, then the goal).
     "plan40": Entry("CT-VAM (small), pixels alone, plan target to 40 steps", [*_PIXELS, "--policy.plan_target_horizon=40"]),
+    # A chunk of 16 of which 8 run (n_action_steps stays 8): each chunk says where the motion goes beyond what
+    # runs, and the engines' joins keep 8 or more actions at delays of 6 and 8, where a chunk of 8 runs dry.
     "chunk16": Entry("CT-VAM (small), pixels alone, chunk 16, 8 executed", [*_PIXELS, "--policy.chunk_size=16"]),
 }
 

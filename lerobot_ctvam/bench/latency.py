@@ -135,7 +135,7 @@ def flops_of(fn: Callable) -> int:
     return counter.get_total_flops()
 
 
-def torch_matmul_gflops(dtype: torch.dtype, n: int, repeats: int, budget_s: float) -> tuple[float, int]:
+def torch_matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 10, budget_s: float = 10.0) -> tuple[float, int]:
     """(GFLOP/s, size) of torch's n x n matmul; at 512 x 512 where this dtype is so slow (bf16 emulated on a
     CPU without bf16 units: about 1 GFLOP/s) that n x n would take minutes."""
     small = torch.randn(512, 512, dtype=dtype)
@@ -164,13 +164,15 @@ def openvino_matmul_gflops(precision: str, n: int, repeats: int) -> float | None
 
 def matmul_peak(dtype: torch.dtype, sizes: tuple[int, ...] = (1024, 2048), repeats: int = 10, budget_s: float = 10.0) -> tuple[float, str]:
     """The fastest square matmul at `dtype` this machine runs now, in GFLOP/s, and what ran it: torch's or
-    OpenVINO's at each size, whichever is fastest (on a Zen 4 EPYC torch's fp32 matmul ran at half
+    OpenVINO's at each size, whichever is fastest (on a Zen 5 EPYC torch's fp32 matmul ran at half
     OpenVINO's rate, so a torch-only peak put OpenVINO's chunk above 100% of it)."""
     precision = "bf16" if dtype == torch.bfloat16 else "f32"
-    measured = []
-    for n in sizes:
-        gflops, size = torch_matmul_gflops(dtype, n, repeats, budget_s)
-        measured.append((gflops, f"torch, {size} x {size}"))
+    measured, torch_fell_back = [], False
+    for n in sorted(sizes):
+        if not torch_fell_back:  # a dtype too slow for n runs 512 x 512 instead, and so for any larger n
+            gflops, size = torch_matmul_gflops(dtype, n, repeats, budget_s)
+            measured.append((gflops, f"torch, {size} x {size}"))
+            torch_fell_back = size < n
         gflops = openvino_matmul_gflops(precision, n, repeats)
         if gflops is not None:
             measured.append((gflops, f"OpenVINO, {n} x {n}"))
@@ -333,7 +335,7 @@ def bench_train_throughput(batch_size: int, repeats: int) -> str:
         "|---|---|---|---|---|",
     ]
     # Training runs in torch: its own matmul rates say whether bf16 is emulated.
-    (peak32, _), (peak16, _) = torch_matmul_gflops(torch.float32, 2048, 10, 10.0), torch_matmul_gflops(torch.bfloat16, 2048, 10, 10.0)
+    (peak32, _), (peak16, _) = torch_matmul_gflops(torch.float32), torch_matmul_gflops(torch.bfloat16)
     no_bf16 = bf16_emulated(peak32, peak16)
     with tempfile.TemporaryDirectory() as tmp:
         for name, image in tqdm(THROUGHPUT_ROWS, desc="train throughput"):
