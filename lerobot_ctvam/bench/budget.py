@@ -66,6 +66,17 @@ RECIPES = {
     # A chunk of 16 of which 8 run (n_action_steps stays 8): each chunk says where the motion goes beyond what
     # runs, and the engines' joins keep 8 or more actions at delays of 6 and 8, where a chunk of 8 runs dry.
     "chunk16": Entry("CT-VAM (small), pixels alone, chunk 16, 8 executed", [*_PIXELS, "--policy.chunk_size=16"]),
+    # Longer chunks (8 executed) with the plan target beyond them, to 48 steps, for the engines' joins at
+    # delays of up to 8 (a chunk of 16) or 11 actions (24), as a slow model has: inferring back to back at a
+    # delay of d leaves each chunk H - d fresh actions to cover the next d.
+    "chunk16plan48": Entry(
+        "CT-VAM (small), pixels alone, chunk 16, 8 executed, plan target to 48 steps",
+        [*_PIXELS, "--policy.chunk_size=16", "--policy.plan_target_horizon=48"],
+    ),
+    "chunk24plan48": Entry(
+        "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps",
+        [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48"],
+    ),
 }
 
 # LeRobot's policies with their own optimiser presets and random backbones (GroupNorm in diffusion's ResNet,
