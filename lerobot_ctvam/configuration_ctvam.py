@@ -136,6 +136,10 @@ class CTVAMConfig(PreTrainedConfig):
             LeRobot dataset has, from its own actions; it asks the encoder where the things the motion
             heads for are. Its prediction joins the dense stream as aux_target_key's does (the two are
             exclusive). 0 disables it.
+        plan_target_window: the plan target's windows, W actions each, from W to H_p (H_p a multiple of W
+            above chunk_size). None: chunk_size, the windows after the chunk. A chunk longer than the
+            actions it executes takes the executed count (e.g. 8 for a chunk of 24): its windows then start
+            inside the chunk, where short episodes still have actions, instead of past its end.
         attention: "tars" (per-stream K/V and softmax, gated sum), "shared_softmax" (per-stream K/V, one
             softmax over all streams, VLA-Adapter style) or "plain" (one K/V projection and one softmax
             over all tokens: a flow-matching transformer without TARS).
@@ -237,6 +241,7 @@ class CTVAMConfig(PreTrainedConfig):
     aux_target_feature: PolicyFeature | None = None
     aux_loss_weight: float = 1.0
     plan_target_horizon: int = 0
+    plan_target_window: int | None = None
     attention: Literal["tars", "shared_softmax", "plain"] = "tars"
     num_action_queries: int = 32
     learnable_action_queries: bool = True
@@ -312,12 +317,15 @@ class CTVAMConfig(PreTrainedConfig):
                 f"image_random_shift must be in [0, image_size / 2) = [0, {self.image_size // 2}), "
                 f"got {self.image_random_shift}."
             )
+        if self.plan_target_window is not None and self.plan_target_window < 1:
+            raise ValueError(f"plan_target_window must be None or >= 1, got {self.plan_target_window}.")
         if self.plan_target_horizon and (
-            self.plan_target_horizon <= self.chunk_size or self.plan_target_horizon % self.chunk_size
+            self.plan_target_horizon <= self.chunk_size or self.plan_target_horizon % self.plan_window
         ):
+            window = "chunk_size" if self.plan_target_window is None else "plan_target_window"
             raise ValueError(
-                f"plan_target_horizon must be 0 or a multiple of chunk_size ({self.chunk_size}) above it, got "
-                f"{self.plan_target_horizon}."
+                f"plan_target_horizon must be 0 or a multiple of {window} ({self.plan_window}) above chunk_size "
+                f"({self.chunk_size}), got {self.plan_target_horizon}."
             )
         if self.plan_target_horizon and self.aux_target_key is not None:
             raise ValueError("plan_target_horizon and aux_target_key both need the perception head: set one of them.")
@@ -491,9 +499,13 @@ class CTVAMConfig(PreTrainedConfig):
         return list(range(max(self.chunk_size, self.plan_target_horizon)))
 
     @property
+    def plan_window(self) -> int:
+        return self.chunk_size if self.plan_target_window is None else self.plan_target_window
+
+    @property
     def plan_target_dim(self) -> int:
-        """Size of the plan target: one mean action per window of chunk_size after the chunk."""
-        windows = max(self.plan_target_horizon - self.chunk_size, 0) // self.chunk_size
+        """Size of the plan target: one mean action per window of plan_window actions after the first."""
+        windows = max(self.plan_target_horizon - self.plan_window, 0) // self.plan_window
         return windows * self.action_feature.shape[0]
 
     @property

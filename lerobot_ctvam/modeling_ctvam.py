@@ -293,8 +293,8 @@ class CTVAMPolicy(PreTrainedPolicy):
         aux_target = self._aux_target(batch) if self.config.aux_target_key else None
         aux_mask = None
         if self.config.plan_target_horizon:  # the chunk is learned by the flow, what follows by the perception head
-            h = self.config.chunk_size
-            aux_target, aux_mask = plan_target(actions[:, h:], None if is_pad is None else is_pad[:, h:], h)
+            h, w = self.config.chunk_size, self.config.plan_window
+            aux_target, aux_mask = plan_target(actions[:, w:], None if is_pad is None else is_pad[:, w:], w)
             actions, is_pad = actions[:, :h], None if is_pad is None else is_pad[:, :h]
         loss, aux = self.model.loss(obs, actions, is_pad, reduction=reduction, aux_target=aux_target, aux_mask=aux_mask)
         info = {"loss": loss.detach().mean().item(), **self.model.gate_values()}

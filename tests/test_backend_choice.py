@@ -51,6 +51,10 @@ def test_the_fastest_within_its_parity_bound_is_chosen_and_the_reason_names_ever
     backend, why = choose(off)
     assert backend == "openvino" and "beyond the bf16 bound" in why
     assert choose([Measured("torch", 30.0, 0.0), Measured("openvino", 31.0, 1e-7)])[0] == "torch"
+    # bf16 changes the actions: a few percent faster, as timing noise can make it, does not buy it.
+    close = [*measured[:2], Measured("openvino_bf16", 19.0, 3e-3)]
+    backend, why = choose(close)
+    assert backend == "openvino" and "openvino_bf16 19.0 ms (max |diff| 3.0e-03) under 1.1x the fastest fp32" in why
 
 
 def test_a_policy_in_training_samples_in_torch_without_measuring(monkeypatch):

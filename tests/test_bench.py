@@ -78,12 +78,14 @@ def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is
     assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].train_args)
     assert POLICIES["ctvam"] == RECIPES["plan40"] and ABLATIONS["tars"].train_args == RECIPES["pixels"].train_args
     assert set(RECIPES["aux"].train_args) - set(RECIPES["pixels"].train_args) == {f"--policy.aux_target_key={OBS_ENV_STATE}"}
-    # One change a row: against pixels alone, or a longer chunk against the plan target (its horizon then a
-    # multiple of the chunk, which follows from the chunk).
+    # One change a row, against its parent: pixels alone by default; a longer chunk against the plan target
+    # (its horizon then a multiple of the chunk, which follows from the chunk).
+    parents = {"chunk16plan48": "plan40", "chunk24plan48": "plan40", "chunk24plan48masked": "chunk24plan48",
+               "chunk24plan48w8": "chunk24plan48masked", "plan40prefix4": "plan40"}
     for name, entry in RECIPES.items():
-        longer_chunk = "plan" in name and name != "plan40"
-        changes = {arg.split("=")[0] for arg in set(entry.train_args) - set(RECIPES["plan40" if longer_chunk else "pixels"].train_args)}
-        changes -= {"--policy.plan_target_horizon"} if longer_chunk else set()
+        parent = parents.get(name, "pixels")
+        changes = {arg.split("=")[0] for arg in set(entry.train_args) - set(RECIPES[parent].train_args)}
+        changes -= {"--policy.plan_target_horizon"} if parent == "plan40" and "chunk" in name else set()
         assert len(changes) == (name != "pixels"), name
 
 

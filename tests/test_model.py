@@ -261,10 +261,31 @@ def test_the_plan_target_comes_from_the_actions_after_the_chunk_and_the_flow_fro
         policy({**batch, ACTION: batch[ACTION][:, :chunk]})
 
 
+def test_a_plan_window_shorter_than_the_chunk_starts_its_windows_inside_the_chunk():
+    chunk = TINY["chunk_size"]
+    window = chunk // 2
+    policy = CTVAMPolicy(tiny_config(plan_target_horizon=2 * chunk, plan_target_window=window))
+    assert policy.config.plan_target_dim == (2 * chunk // window - 1) * policy.config.action_feature.shape[0]
+    batch = tiny_batch(policy.config, batch_size=4)
+    assert batch[ACTION].shape[1] == 2 * chunk
+
+    def aux_mse(actions_moved: slice) -> float:
+        moved = {**batch, ACTION: batch[ACTION].clone()}
+        moved[ACTION][:, actions_moved] += 0.5
+        torch.manual_seed(1)  # the same noise and flow times
+        return policy(moved)[1]["aux_mse"]
+
+    # The chunk's later actions are a window of the target; its first window, the executed actions, is not.
+    assert aux_mse(slice(window, chunk)) != pytest.approx(aux_mse(slice(0, 0)))
+    assert aux_mse(slice(0, window)) == pytest.approx(aux_mse(slice(0, 0)))
+
+
 @pytest.mark.parametrize("horizon", [4, 12])
 def test_plan_target_horizon_must_be_a_multiple_of_the_chunk_above_it(horizon):
     with pytest.raises(ValueError, match="plan_target_horizon"):
         tiny_config(chunk_size=8, plan_target_horizon=horizon)
+    with pytest.raises(ValueError, match=r"multiple of plan_target_window \(8\) above chunk_size \(16\)"):
+        tiny_config(chunk_size=16, plan_target_window=8, plan_target_horizon=36)
 
 
 def test_plan_target_and_aux_target_are_exclusive():

@@ -64,6 +64,25 @@ def test_memory_and_velocity_match_eager(policies):
     assert backend.startup_s > 0
 
 
+def test_every_join_runs_on_one_velocity_graph(policies):
+    """A flow time per action (the trained join's clean prefix) needs no graph of its own: converting one at
+    the first chunk that needs it takes seconds in the middle of a rollout, and LeRobot's engine starves."""
+    eager, _ = policies
+    model = eager.model.eval()
+    backend = OpenVINOCTVAM(model, "f32")
+    obs = eager._observation(eager._remember(observation(eager.config)))
+    with torch.no_grad():
+        memory = backend.encode(obs)
+        actions = torch.rand(1, H, D) * 2 - 1
+        per_chunk = backend.velocity(actions, torch.full((1,), 0.5), memory)
+        clean_prefix = torch.full((1, H), 0.5)
+        clean_prefix[:, :3] = 1.0
+        gap = (backend.velocity(actions, clean_prefix, memory) - model.velocity(actions, clean_prefix, memory)).abs().max()
+        assert gap <= 1e-4
+        assert (per_chunk - model.velocity(actions, torch.full((1,), 0.5), memory)).abs().max() <= 1e-4
+    assert backend.converted == 2  # the encoder and one velocity step
+
+
 def test_the_chunk_matches_eager_and_the_fci_overlap_stays_exact(policies):
     eager, fast = policies
     obs, noise = observation(eager.config), uniform_noise((1, H, D))

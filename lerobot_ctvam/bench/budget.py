@@ -77,6 +77,27 @@ RECIPES = {
         "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps",
         [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48"],
     ),
+    # Most Fetch episodes end within 14 frames, so most of a chunk of 24 lies past the episode's end: LeRobot
+    # pads it with copies of the last action, which take most of the loss unless they are left out of it.
+    "chunk24plan48masked": Entry(
+        "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps, padding out of the loss",
+        [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48", "--policy.do_mask_loss_for_padding=true"],
+    ),
+    # The plan target's windows of 8 from step 8 on, inside the chunk of 24 (its windows of 24 from step 24 on
+    # lie past the end of most episodes: one window, mostly empty).
+    "chunk24plan48w8": Entry(
+        "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps in windows of 8, padding out of the loss",
+        [
+            *_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48", "--policy.do_mask_loss_for_padding=true",
+            "--policy.plan_target_window=8",
+        ],  # fmt: skip
+    ),
+    # Training-time RTC on the main job's recipe: the first d ~ U{0..4} actions enter clean and out of the loss,
+    # so that the engines' `trained` join can hand the executed prefix to the model.
+    "plan40prefix4": Entry(
+        "CT-VAM (small), pixels alone, plan target to 40 steps, prefix conditioning to 4 actions",
+        [*_PIXELS, "--policy.plan_target_horizon=40", "--policy.rtc_training_max_delay=4"],
+    ),
 }
 
 # LeRobot's policies with their own optimiser presets and random backbones (GroupNorm in diffusion's ResNet,

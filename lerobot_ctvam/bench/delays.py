@@ -3,7 +3,8 @@
 Each cell holds a policy's inference delay at d actions, whatever the CPU, by a controlled added latency
 inside the policy call: ``--policy.simulated_latency_s=(d - 1/2) / fps`` makes every `predict_action_chunk`
 return (d - 1/2) control periods after it was called (the computation must fit in that), so LeRobot's
-engines, which pass ``inference_delay = ceil(turnaround * fps)``, measure a delay of d. The simulated robot
+engines, which pass ``inference_delay = ceil(turnaround * fps)``, measure a delay of d. Every cell samples
+with eager fp32 torch (``--policy.inference_backend=torch``), so that all cells share one arithmetic. The simulated robot
 runs in real time: the actions it executes during an inference are those of the wall clock. The default
 rate is 10 Hz, so that the sim's own step (tens of ms with the CPU renderer) fits in a period; a delay in
 actions means the same at any rate, since the sim advances one step per action. Runtimes:
@@ -41,6 +42,9 @@ from lerobot_ctvam.stats import format_success
 RUNTIMES = ("rtc", "server", "sync", "eval_async")
 DEFAULT_REFILL_ACTIONS = 0.5 * 25  # lerobot-rollout --inference.type=remote refills at 0.5 s: 12.5 actions at 25 Hz
 SERVER_READY_S = 180
+# Every cell samples with eager fp32 torch: `auto` measures the backends at load, and beside other cells it
+# could pick bf16 in one process and fp32 in the next. The added latency makes the backend's speed moot.
+PINNED_BACKEND = "torch"
 BIN = Path(sys.executable).parent
 
 
@@ -124,7 +128,8 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
         run_logged(
             [
                 str(BIN / "ctvam-eval-async"), f"--policy.path={args.policy_path}",
-                f"--policy.simulated_latency_s={latency}", "--env.type=fetch", f"--env.task={task}",
+                f"--policy.simulated_latency_s={latency}", f"--policy.inference_backend={PINNED_BACKEND}",
+                "--env.type=fetch", f"--env.task={task}",
                 f"--eval.n_episodes={args.episodes}", "--eval.batch_size=1", f"--modes=[{'async' if join == 'none' else join}]",
                 f"--control_period_s={1 / args.fps}", f"--overlap={delay}", f"--seed={args.seed}", f"--output_dir={eval_dir}",
             ],
@@ -136,10 +141,15 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
     # Episodes of up to EPISODE_LENGTH periods, each after its first chunk (a cold start), and the warm-up.
     duration = args.episodes * (EPISODE_LENGTH + delay) / args.fps * 1.15 + 10
     if runtime == "server":
-        checkpoint = served_checkpoint(Path(args.policy_path), out / f"{name}_checkpoint", inpainting=join, simulated_latency_s=latency)
+        checkpoint = served_checkpoint(
+            Path(args.policy_path), out / f"{name}_checkpoint", inpainting=join, simulated_latency_s=latency, inference_backend=PINNED_BACKEND
+        )
         run_served(args, checkpoint, fetch_sim_rollout(args, task, results, duration), out / f"{name}.log")
     else:
-        policy = [f"--policy.path={args.policy_path}", f"--policy.simulated_latency_s={latency}", "--device=cpu"]
+        policy = [
+            f"--policy.path={args.policy_path}", f"--policy.simulated_latency_s={latency}", "--device=cpu",
+            f"--policy.inference_backend={PINNED_BACKEND}",
+        ]  # fmt: skip
         if runtime == "rtc":
             policy.append(f"--policy.inpainting={join}")
         run_logged(fetch_sim_rollout(args, task, results, duration, *policy, f"--inference.type={runtime}"), out / f"{name}.log")

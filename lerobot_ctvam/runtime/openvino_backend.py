@@ -228,6 +228,10 @@ class OpenVINOCTVAM:
         return unflatten_memory(tuple(self._run(compiled, inputs)))
 
     def velocity(self, noised_actions: Tensor, tau: Tensor, memory: list[dict[str, KV]]) -> Tensor:
+        # One graph for every join: a flow time per action (the trained join gives its prefix tau = 1). A
+        # second shape would be converted at the first chunk that needs it, seconds in the middle of a rollout.
+        if tau.dim() == 1:
+            tau = tau[:, None].expand(-1, noised_actions.shape[1])
         inputs = (noised_actions, tau, *flatten_memory(memory))
         key = ("velocity step", *(tuple(t.shape) for t in inputs))
         return self._run(self._compile(key, lambda: _Velocity(self.model), inputs), inputs)[0]
