@@ -4,10 +4,10 @@ Each cell holds a policy's inference delay at d actions, whatever the CPU, by a 
 inside the policy call: ``--policy.simulated_latency_s=(d - 1/2) / fps`` makes every `predict_action_chunk`
 return (d - 1/2) control periods after it was called (the computation must fit in that), so LeRobot's
 engines, which pass ``inference_delay = ceil(turnaround * fps)``, measure a delay of d. Every cell samples
-with eager fp32 torch (``--policy.inference_backend=torch``), so that all cells share one arithmetic. The simulated robot
-runs in real time: the actions it executes during an inference are those of the wall clock. The default
-rate is 10 Hz, so that the sim's own step (tens of ms with the CPU renderer) fits in a period; a delay in
-actions means the same at any rate, since the sim advances one step per action. Runtimes:
+with eager fp32 torch (``--policy.inference_backend=torch``), so that all cells share one arithmetic. The
+simulated robot runs in real time: the actions it executes during an inference are those of the wall clock.
+The default rate is 10 Hz, so that the sim's own step (tens of ms with the CPU renderer) fits in a period; a
+delay in actions means the same at any rate, since the sim advances one step per action. Runtimes:
 
 * ``rtc``: ``lerobot-rollout --robot.type=fetch_sim --inference.type=rtc`` (LeRobot's RTC engine, in-process,
   its default ``--inference.queue_threshold``);
