@@ -319,13 +319,15 @@ class CTVAMConfig(PreTrainedConfig):
             )
         if self.plan_target_window is not None and self.plan_target_window < 1:
             raise ValueError(f"plan_target_window must be None or >= 1, got {self.plan_target_window}.")
+        # Above the window too: a horizon of one window leaves no window after it, and no perception head.
         if self.plan_target_horizon and (
-            self.plan_target_horizon <= self.chunk_size or self.plan_target_horizon % self.plan_window
+            self.plan_target_horizon <= max(self.chunk_size, self.plan_window)
+            or self.plan_target_horizon % self.plan_window
         ):
             window = "chunk_size" if self.plan_target_window is None else "plan_target_window"
             raise ValueError(
                 f"plan_target_horizon must be 0 or a multiple of {window} ({self.plan_window}) above chunk_size "
-                f"({self.chunk_size}), got {self.plan_target_horizon}."
+                f"({self.chunk_size}) and the window, got {self.plan_target_horizon}."
             )
         if self.plan_target_horizon and self.aux_target_key is not None:
             raise ValueError("plan_target_horizon and aux_target_key both need the perception head: set one of them.")

@@ -286,6 +286,8 @@ def test_plan_target_horizon_must_be_a_multiple_of_the_chunk_above_it(horizon):
         tiny_config(chunk_size=8, plan_target_horizon=horizon)
     with pytest.raises(ValueError, match=r"multiple of plan_target_window \(8\) above chunk_size \(16\)"):
         tiny_config(chunk_size=16, plan_target_window=8, plan_target_horizon=36)
+    with pytest.raises(ValueError, match=r"plan_target_window \(16\) above chunk_size \(8\) and the window"):
+        tiny_config(chunk_size=8, plan_target_window=16, plan_target_horizon=16)  # no window after the first
 
 
 def test_plan_target_and_aux_target_are_exclusive():
