@@ -42,6 +42,8 @@ class Entry:
 # what any LeRobot dataset has. Each other recipe is one change against it, kept as a row whether or not it
 # helped; the main job's (examples/main_job.sh) is plan40.
 _PIXELS = ["--policy.type=ctvam", "--policy.preset=small"]
+_CHUNK24 = [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48"]
+_MASKED = "--policy.do_mask_loss_for_padding=true"
 RECIPES = {
     "pixels": Entry("CT-VAM (small), pixels alone", _PIXELS),
     # The sim-only block and goal positions as a training target (a real robot's dataset has none).
@@ -75,22 +77,19 @@ RECIPES = {
     ),
     "chunk24plan48": Entry(
         "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps",
-        [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48"],
+        _CHUNK24,
     ),
     # Most Fetch episodes end within 14 frames, so most of a chunk of 24 lies past the episode's end: LeRobot
     # pads it with copies of the last action, which take most of the loss unless they are left out of it.
     "chunk24plan48masked": Entry(
         "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps, padding out of the loss",
-        [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48", "--policy.do_mask_loss_for_padding=true"],
+        [*_CHUNK24, _MASKED],
     ),
     # The plan target's windows of 8 from step 8 on, inside the chunk of 24 (its windows of 24 from step 24 on
     # lie past the end of most episodes: one window, mostly empty).
     "chunk24plan48w8": Entry(
         "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps in windows of 8, padding out of the loss",
-        [
-            *_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48", "--policy.do_mask_loss_for_padding=true",
-            "--policy.plan_target_window=8",
-        ],  # fmt: skip
+        [*_CHUNK24, _MASKED, "--policy.plan_target_window=8"],
     ),
     # Training-time RTC on the main job's recipe: the first d ~ U{0..4} actions enter clean and out of the loss,
     # so that the engines' `trained` join can hand the executed prefix to the model.
