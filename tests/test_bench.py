@@ -21,7 +21,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 from lerobot_ctvam.bench import learning_curve, publish
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, RECIPES, Budget, step_seconds, table, training_dataset
-from lerobot_ctvam.bench.delays import served_checkpoint
+from lerobot_ctvam.bench.delays import cell_figures, served_checkpoint
 from lerobot_ctvam.bench.latency import bf16_emulated, matmul_peak, openvino_matmul_gflops, torch_matmul_gflops
 from lerobot_ctvam.bench.plots import plot_latency, plot_success
 from lerobot_ctvam.envs.record import RecordConfig, record
@@ -81,7 +81,8 @@ def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is
     # One change a row, against its parent: pixels alone by default; a longer chunk against the plan target
     # (its horizon then a multiple of the chunk, which follows from the chunk).
     parents = {"chunk16plan48": "plan40", "chunk24plan48": "plan40", "chunk24plan48masked": "chunk24plan48",
-               "chunk24plan48w8": "chunk24plan48masked", "plan40prefix4": "plan40"}
+               "chunk24plan48w8": "chunk24plan48masked", "chunk24plan48w8prefix11": "chunk24plan48w8",
+               "plan40prefix4": "plan40"}
     for name, entry in RECIPES.items():
         parent = parents.get(name, "pixels")
         changes = {arg.split("=")[0] for arg in set(entry.train_args) - set(RECIPES[parent].train_args)}
@@ -189,6 +190,15 @@ def test_the_served_checkpoint_overrides_its_config_and_links_the_rest(tmp_path)
     assert linked == {p.name for p in source.iterdir()} - {"config.json"}
     policy = CTVAMPolicy.from_pretrained(copy)  # loads as lerobot-policy-server loads it
     assert policy.config.inpainting == "none" and policy.config.simulated_latency_s == 0.15
+
+
+def test_a_ctvam_eval_async_cell_holds_only_beyond_the_cold_start_as_fetch_sim_counts():
+    """fetch_sim's clock starts with an episode's first command; a ctvam-eval-async row's stall S includes the
+    first chunk's wait L0, which is no held step."""
+    row = {"n_episodes": 30, "pc_success": 80.0, "T_s": 3.2, "stall_s": 0.35, "stall_after_first_s": 0.032,
+           "effective_hz": 8.9, "switch_jump_mean": 0.29, "switch_jump_max": 1.24}  # fmt: skip
+    figures = cell_figures(row)
+    assert figures["held_pct"] == pytest.approx(1.0) and figures["successes"] == 24
 
 
 @pytest.mark.slow

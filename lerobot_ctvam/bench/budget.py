@@ -91,6 +91,13 @@ RECIPES = {
         "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps in windows of 8, padding out of the loss",
         [*_CHUNK24, _MASKED, "--policy.plan_target_window=8"],
     ),
+    # Training-time RTC on the chunk of 24 for a slow model (d = 11 at 25 Hz): the model learns to continue the
+    # d ~ U{0..11} actions that execute while it runs, in place of planning from a frame d steps old alone.
+    "chunk24plan48w8prefix11": Entry(
+        "CT-VAM (small), pixels alone, chunk 24, 8 executed, plan target to 48 steps in windows of 8, padding out "
+        "of the loss, prefix conditioning to 11 actions",
+        [*_CHUNK24, _MASKED, "--policy.plan_target_window=8", "--policy.rtc_training_max_delay=11"],
+    ),
     # Training-time RTC on the main job's recipe: the first d ~ U{0..4} actions enter clean and out of the loss,
     # so that the engines' `trained` join can hand the executed prefix to the model.
     "plan40prefix4": Entry(

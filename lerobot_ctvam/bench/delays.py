@@ -157,12 +157,14 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
 
 
 def cell_figures(summary: dict) -> dict:
-    """One row's figures from fetch_sim's summary or from a ctvam-eval-async result (its stall S over T as
-    the held share, its effective rate, its jumps at the chunk switches)."""
+    """One row's figures from fetch_sim's summary or from a ctvam-eval-async result (its exposed stall S - L0
+    over T as the held share, its effective rate, its jumps at the chunk switches)."""
     if "n_episodes" in summary:  # ctvam-eval-async
+        # fetch_sim's clock starts with an episode's first command, so its held steps leave out the cold start
+        # L0 (the first chunk's wait): so does the held share here.
         return {
             "episodes": summary["n_episodes"], "successes": round(summary["pc_success"] * summary["n_episodes"] / 100),
-            "held_pct": 100 * summary["stall_s"] / summary["T_s"], "commands_hz": summary["effective_hz"],
+            "held_pct": 100 * summary["stall_after_first_s"] / summary["T_s"], "commands_hz": summary["effective_hz"],
             "jump_mean": summary["switch_jump_mean"], "jump_max": summary["switch_jump_max"],
         }  # fmt: skip
     return {
@@ -181,7 +183,7 @@ def bench_delays(args) -> str:
     rows = [
         f"{', '.join(args.tasks)} at {args.fps} Hz in real time, at least {args.episodes} finished episodes per cell from seed "
         f"{args.seed}; checkpoint `{Path(args.policy_path).name}`. d: the inference delay in actions, held by an added latency "
-        "of (d - 1/2) periods. Held steps: periods without a command (ctvam-eval-async: its stall S over T). Action jump: the "
+        "of (d - 1/2) periods. Held steps: periods without a command (ctvam-eval-async: its exposed stall S - L0 over T). Action jump: the "
         "largest change of a command over one step (max norm, commands in [-1, 1]).",
         "",
         "| task | runtime | join | d | success [95% CI] | held steps % | commands Hz | action jump mean/max |",
