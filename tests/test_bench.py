@@ -23,7 +23,7 @@ from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, RECIPES, Budget, step_seconds, table, training_dataset
 from lerobot_ctvam.bench.delays import cell_figures, served_checkpoint
 from lerobot_ctvam.bench.latency import bf16_emulated, matmul_peak, openvino_matmul_gflops, torch_matmul_gflops
-from lerobot_ctvam.bench.plots import plot_latency, plot_success
+from lerobot_ctvam.bench.plots import plot_latency, plot_success, plot_success_against_minutes
 from lerobot_ctvam.envs.record import RecordConfig, record
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 
@@ -74,6 +74,21 @@ def test_table_reports_the_mean_and_range_of_the_draws_and_each_draw_with_its_in
     assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
 
 
+def test_an_equal_minutes_table_gives_test_success_at_each_checkpoint_as_the_draws_mean_and_range(tmp_path):
+    budget = Budget("local/x", tmp_path, steps=10, batch_size=2, tasks="reach,push", n_episodes=4, seeds=(1, 2), minutes=10)
+    success = {"validation": {"reach": [50.0, 100.0], "push": [25.0, 0.0]}, "test": {"reach": [75.0, 25.0], "push": [0.0, 50.0]}}
+    # Per draw: the halfway checkpoint, then the last (whose rates are the draw's test success).
+    curve = [[(5.2, {"reach": 50.0, "push": 0.0}), (10.4, {"reach": 75.0, "push": 0.0})],
+             [(4.8, {"reach": 0.0, "push": 25.0}), (9.6, {"reach": 25.0, "push": 50.0})]]
+    rows = [{"label": "A", "success": success, "steps": 10, "train_min": 10.0, "curve": curve}]
+    text = table(rows, budget)
+    assert "| A | 5.0 | 25.0 (0-50) | 12.5 (0-25) | 18.8 |" in text
+    assert "| A | 10.0 | 50.0 (25-75) | 25.0 (0-50) | 37.5 |" in text
+    assert "each checkpoint" not in table([{k: v for k, v in rows[0].items() if k != "curve"}], budget)
+    plot_success_against_minutes(rows, ["reach", "push"], 4, tmp_path / "m.png", "t")
+    assert (tmp_path / "m.png").stat().st_size > 0
+
+
 def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is_its_own_row():
     assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].train_args)
     assert POLICIES["ctvam"] == RECIPES["plan40"] and ABLATIONS["tars"].train_args == RECIPES["pixels"].train_args
@@ -106,10 +121,13 @@ def test_the_matmul_peak_is_the_faster_of_torch_and_openvino():
 
 def test_step_seconds_reads_the_last_logged_interval():
     log = (
-        "INFO step:20 smpl:320 loss:1.6 updt_s:0.766 data_s:5.913 smp/s:2\r"
-        "Training: 50%|#### | 30/60\rINFO step:40 smpl:640 loss:0.9 updt_s:0.364 data_s:0.031 smp/s:40\n"
+        # LeRobot 0.7.1's lines, between its progress bar's
+        "INFO 2026-12-24 20:24:51 ot_train.py:887 step:20 smpl:320 ep:23 epch:0.01 loss:0.917 grdn:4.096 lr:2.1e-05 "
+        "data_s:0.499 prep_s:0.005 updt_s:0.198 step_s:0.702 smp/s:23 gate_aq:1.000\r"
+        "Training:  52%|#####3    | 21/40 [00:14<00:03,  6.02step/s]\rINFO 2026-12-24 20:24:55 ot_train.py:887 step:40 "
+        "smpl:640 ep:47 epch:0.03 loss:0.738 grdn:2.388 lr:6.1e-05 data_s:0.006 prep_s:0.003 updt_s:0.163 step_s:0.172 smp/s:93\n"
     )
-    assert step_seconds(log) == pytest.approx(0.395)
+    assert step_seconds(log) == pytest.approx(0.172)
     with pytest.raises(RuntimeError, match="no step times"):
         step_seconds("Training: 0%| 0/60")
 

@@ -107,26 +107,38 @@ RECIPES = {
 }
 
 # LeRobot's policies with their own optimiser presets and random backbones (GroupNorm in diffusion's ResNet,
-# as Diffusion Policy trains it from scratch). Diffusion's U-Net has Diffusion Policy's original widths
-# (256, 512, 1024): LeRobot's default (512, 1024, 2048) trained at 5.1 s/step on two cores, beyond any
-# shared budget. Chunks fit 50-step Fetch episodes: CT-VAM's H=8 for ACT (its default 100 would run a whole
-# episode open loop), horizon 16 with 8 executed actions for diffusion, which also keeps every frame (its
-# default drops the last 7 of each episode, all of a reach episode) and samples with DDIM in 8 steps, as
-# the paper compares. No entry augments its images (CT-VAM's recipe has no random shift; diffusion's
-# random crop is off by default).
+# as Diffusion Policy trains it from scratch), configured for this machine: each step should cost about what
+# CT-VAM's does. ResNet18, the smallest backbone both take, is the floor: on 96x96 frames at one torch thread
+# (2026-12-24, Zen 5) CT-VAM steps in 0.20 s, ACT's defaults in 1.75 s and diffusion's (U-Net 256-512-1024, two
+# frames) in 1.83 s. ACT's transformer at 256 wide, 1024 feed-forward, 2 encoder and 2 VAE-encoder layers steps
+# in 0.64 s; diffusion's U-Net at 64-128-256 on one frame (CT-VAM's input) in 0.66 s (two frames: 1.04 s).
+# Chunks fit 50-step Fetch episodes and run as CT-VAM's, 8 actions executed: ACT's chunk is 8 (its default 100
+# would run a whole episode open loop); diffusion's horizon 16, and it keeps every frame (its default drops the
+# last 7 of each episode, all of a reach episode) and samples with DDIM in 8 steps, as the paper compares. No
+# entry augments its images (CT-VAM's recipe has no random shift; diffusion's random crop is off by default).
+# Their optimiser presets are set for runs of 100k steps, which a CPU budget is not: ACT's constant lr 1e-5 moves
+# its weights little in hundreds of steps, so it trains at 1e-4 (diffusion's and CT-VAM's paper preset's), and
+# diffusion warms up for 150 steps, the share of its run that CT-VAM's 500 are of CT-VAM's at equal minutes
+# (its preset's 500 would be most of a run).
 POLICIES = {
     "ctvam": RECIPES["plan40"],
     "ctvam_aux": RECIPES["aux"],
     "diffusion": Entry(
         "Diffusion",
         [
-            "--policy.type=diffusion", *RANDOM_RESNET, "--policy.use_group_norm=true", "--policy.down_dims=[256,512,1024]",
-            "--policy.horizon=16",
-            "--policy.n_action_steps=8", "--policy.drop_n_last_frames=0", "--policy.noise_scheduler_type=DDIM",
-            "--policy.num_inference_steps=8",
+            "--policy.type=diffusion", *RANDOM_RESNET, "--policy.use_group_norm=true", "--policy.down_dims=[64,128,256]",
+            "--policy.n_obs_steps=1", "--policy.horizon=16", "--policy.n_action_steps=8", "--policy.drop_n_last_frames=0",
+            "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=8", "--policy.scheduler_warmup_steps=150",
         ],
     ),
-    "act": Entry("ACT", ["--policy.type=act", *RANDOM_RESNET, "--policy.chunk_size=8", "--policy.n_action_steps=8"]),
+    "act": Entry(
+        "ACT",
+        [
+            "--policy.type=act", *RANDOM_RESNET, "--policy.chunk_size=8", "--policy.n_action_steps=8", "--policy.dim_model=256",
+            "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2", "--policy.n_vae_encoder_layers=2",
+            "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4",
+        ],
+    ),
 }
 
 # The paper's ablations from pixels alone, each one switch away from the default CT-VAM (TARS, N_q = 32,
@@ -183,24 +195,24 @@ def run_logged(cmd: list[str], log: Path, env: dict[str, str] | None = None) -> 
 
 
 def _train_cmd(entry: Entry, budget: Budget, dataset_root: Path, steps: int, seed: int, output_dir: Path, bin_dir: Path,
-               log_freq: int = 100, save: bool = True) -> list[str]:
+               log_freq: int = 100, save: bool = True, save_freq: int | None = None) -> list[str]:
     return [
         str(bin_dir / "lerobot-train"), *entry.train_args, "--policy.push_to_hub=false",
         "--policy.device=cpu", f"--dataset.repo_id={budget.dataset_repo_id}",
         f"--dataset.root={dataset_root}", f"--steps={steps}",
         f"--batch_size={budget.batch_size}", f"--seed={seed}", "--num_workers=1",
-        f"--log_freq={log_freq}", f"--save_freq={steps}", f"--save_checkpoint={str(save).lower()}",
+        f"--log_freq={log_freq}", f"--save_freq={save_freq or steps}", f"--save_checkpoint={str(save).lower()}",
         f"--output_dir={output_dir}", "--trackio.enable=false",
     ]
 
 
 def step_seconds(train_log: str) -> float:
-    """Seconds per training step in lerobot-train's last logged interval (update plus waiting for data)."""
-    logged = re.findall(r"updt_s:([0-9.]+) data_s:([0-9.]+)", train_log)
+    """Seconds per training step in lerobot-train's last logged interval: its step_s (waiting for data,
+    preprocessing and the update)."""
+    logged = re.findall(r" step_s:([0-9.]+)", train_log)
     if not logged:
-        raise RuntimeError("lerobot-train logged no step times (updt_s/data_s)")
-    update, data = logged[-1]
-    return float(update) + float(data)
+        raise RuntimeError("lerobot-train logged no step times (step_s)")
+    return float(logged[-1])
 
 
 def plan_steps(name: str, entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> int:
@@ -245,20 +257,46 @@ def training_dataset(entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> 
     return copy
 
 
+def _evaluate(weights: Path, extra_args: list[str], budget: Budget, first_seed: int, eval_dir: Path, bin_dir: Path) -> dict[str, float]:
+    """lerobot-eval of one checkpoint on one seed set (reused when its eval_info.json is there): success % per task."""
+    eval_info = eval_dir / "eval_info.json"
+    if not eval_info.exists():
+        shutil.rmtree(eval_dir, ignore_errors=True)
+        run_logged(
+            [
+                str(bin_dir / "lerobot-eval"), f"--policy.path={weights}",
+                *extra_args, "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
+                "--eval.batch_size=1", f"--seed={first_seed}", f"--output_dir={eval_dir}",
+            ],
+            eval_dir.with_suffix(".log"),
+        )
+    groups = json.loads(eval_info.read_text())["per_group"]
+    return {task: groups[task]["pc_success"] for task in budget.tasks.split(",")}
+
+
 def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Path, bin_dir: Path, progress=None) -> dict:
     """Train one draw of an entry per training seed and evaluate each on every seed set; the entry's row:
-    label, steps, mean training minutes, and ``success[seed_set][task]``, one % per draw in seed order."""
+    label, steps, mean training minutes, and ``success[seed_set][task]``, one % per draw in seed order.
+    An equal-minutes budget also evaluates each draw's halfway checkpoint on the test seeds: the row's
+    ``curve`` holds, per draw, ``(training minutes, success % per task)`` for both checkpoints."""
     success = {seed_set: {task: [] for task in budget.tasks.split(",")} for seed_set in budget.eval_seeds}
-    train_seconds = []
+    train_seconds, curve = [], []
     for seed in budget.seeds:
         draw = out / name / f"seed_{seed}"
         timing = draw / "train_seconds.txt"
+        checkpoint_minutes = draw / "checkpoint_minutes.json"
         if not timing.exists():
             shutil.rmtree(draw, ignore_errors=True)
             draw.mkdir(parents=True)
             dataset_root = training_dataset(entry, budget, out, bin_dir)
-            start = time.perf_counter()
-            run_logged(_train_cmd(entry, budget, dataset_root, steps, seed, draw / "train", bin_dir), draw / "train.log", TRAIN_ENV)
+            start, started_at = time.perf_counter(), time.time()
+            # An equal-minutes draw also keeps its halfway checkpoint, for success against training minutes.
+            save_freq = max(1, steps // 2) if budget.minutes is not None else steps
+            cmd = _train_cmd(entry, budget, dataset_root, steps, seed, draw / "train", bin_dir, save_freq=save_freq)
+            run_logged(cmd, draw / "train.log", TRAIN_ENV)
+            # Each checkpoint's training minutes: its weights' write time since the trainer started.
+            written = {d.name: (d / "pretrained_model/model.safetensors").stat().st_mtime for d in (draw / "train/checkpoints").glob("[0-9]*")}
+            checkpoint_minutes.write_text(json.dumps({step: (t - started_at) / 60 for step, t in sorted(written.items())}))
             timing.write_text(f"{time.perf_counter() - start:.0f}\n")
         train_seconds.append(int(timing.read_text()))
         # CT-VAM samples in fp32 eager torch here, whatever its default backend would choose on this CPU
@@ -268,23 +306,21 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Pat
         last = draw / "train/checkpoints/last"
         weights = last / "pretrained_model_ema" if (last / "pretrained_model_ema").is_dir() else last / "pretrained_model"
         for seed_set, first_seed in budget.eval_seeds.items():
-            eval_info = draw / f"eval_{seed_set}" / "eval_info.json"
-            if not eval_info.exists():
-                shutil.rmtree(eval_info.parent, ignore_errors=True)
-                run_logged(
-                    [
-                        str(bin_dir / "lerobot-eval"), f"--policy.path={weights}",
-                        *fp32, "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
-                        "--eval.batch_size=1", f"--seed={first_seed}", f"--output_dir={eval_info.parent}",
-                    ],
-                    draw / f"eval_{seed_set}.log",
-                )
-            groups = json.loads(eval_info.read_text())["per_group"]
-            for task, rates in success[seed_set].items():
-                rates.append(groups[task]["pc_success"])
+            for task, rate in _evaluate(weights, fp32, budget, first_seed, draw / f"eval_{seed_set}", bin_dir).items():
+                success[seed_set][task].append(rate)
+        if budget.minutes is not None and "test" in budget.eval_seeds:
+            minutes = json.loads(checkpoint_minutes.read_text())
+            *earlier, final = sorted(minutes)
+            points = [
+                (minutes[step], _evaluate(draw / f"train/checkpoints/{step}/pretrained_model", fp32, budget,
+                                          budget.eval_seeds["test"], draw / f"eval_test_step_{step}", bin_dir))
+                for step in earlier
+            ]
+            curve.append([*points, (minutes[final], {task: rates[-1] for task, rates in success["test"].items()})])
         if progress is not None:
             progress.update()
-    return {"label": entry.label, "success": success, "steps": steps, "train_min": mean(train_seconds) / 60}
+    row = {"label": entry.label, "success": success, "steps": steps, "train_min": mean(train_seconds) / 60}
+    return {**row, "curve": curve} if curve else row
 
 
 def _rate_with_interval(percent: float, n: int) -> str:
@@ -330,4 +366,18 @@ def table(rows: list[dict], budget: Budget) -> str:
             for seed_set, per_task in row["success"].items():
                 cells = " | ".join(_rate_with_interval(per_task[t][i], budget.n_episodes) for t in tasks)
                 lines.append(f"| {row['label']} | {seed} | {seed_set} | {cells} |")
+    curves = [row for row in rows if "curve" in row]
+    if curves:
+        lines += [
+            "",
+            "Test seeds at each checkpoint, success %: the mean over the draws (their min-max):",
+            "",
+            f"| policy | training min | {' | '.join(f'{t} %' for t in tasks)} | mean % |",
+            f"|---|---|{'---|' * len(tasks)}---|",
+        ]
+        for row in curves:
+            for points in zip(*row["curve"], strict=True):  # one (minutes, rates) per draw
+                cells = " | ".join(_mean_and_range([rates[t] for _, rates in points]) for t in tasks)
+                overall = mean(mean(rates[t] for t in tasks) for _, rates in points)
+                lines.append(f"| {row['label']} | {mean(m for m, _ in points):.1f} | {cells} | {overall:.1f} |")
     return "\n".join(lines)

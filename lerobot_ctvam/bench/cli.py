@@ -29,7 +29,7 @@ from lerobot_ctvam.bench import budget as bench_budget
 from lerobot_ctvam.bench import delays
 from lerobot_ctvam.bench import learning_curve, perception
 from lerobot_ctvam.bench.latency import bench_latency, bench_train_throughput
-from lerobot_ctvam.bench.plots import plot_success
+from lerobot_ctvam.bench.plots import plot_success, plot_success_against_minutes
 from lerobot_ctvam.bench.publish import publish
 
 
@@ -52,6 +52,11 @@ def bench_equal_budget(args, entries: dict[str, bench_budget.Entry], title: str,
         plot = out / "img" / f"{name}_{seed_set}.png"
         plot_success(rows, args.tasks.split(","), seed_set, args.n_episodes, plot, f"{title}, {seed_set} seeds")
         text += f"\n\n![{title}, {seed_set} seeds](img/{plot.name})"
+    curves = [row for row in rows if "curve" in row]
+    if curves:
+        plot = out / "img" / f"{name}_against_minutes.png"
+        plot_success_against_minutes(curves, args.tasks.split(","), args.n_episodes, plot, f"{title}: test success against training minutes")
+        text += f"\n\n![{title}: test success against training minutes](img/{plot.name})"
     return text
 
 

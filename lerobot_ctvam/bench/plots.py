@@ -34,6 +34,28 @@ def plot_success(rows: list[dict], tasks: list[str], seed_set: str, n_episodes: 
     _save(fig, path)
 
 
+def plot_success_against_minutes(rows: list[dict], tasks: list[str], n_episodes: int, path: Path, title: str) -> None:
+    """Test-seed success (the mean over the tasks) against training minutes, one line per row through the
+    draws' mean at each checkpoint, a bar from the lowest draw to the highest (rows with a ``curve``, as
+    ``budget.train_and_eval`` returns them on an equal-minutes budget)."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for row in rows:
+        by_checkpoint = list(zip(*row["curve"], strict=True))  # per checkpoint: one (minutes, rates) per draw
+        minutes = [sum(m for m, _ in points) / len(points) for points in by_checkpoint]
+        draws = [[sum(rates[t] for t in tasks) / len(tasks) for _, rates in points] for points in by_checkpoint]
+        means = [sum(d) / len(d) for d in draws]
+        spread = [[m - min(d) for m, d in zip(means, draws, strict=True)], [max(d) - m for m, d in zip(means, draws, strict=True)]]
+        ax.errorbar(minutes, means, yerr=spread, marker="o", capsize=3, label=row["label"])
+    n_draws = len(rows[0]["curve"])
+    ax.set_xlabel("training minutes (the same machine, the same run)")
+    ax.set_ylabel(f"test success %, mean of {', '.join(tasks)}\n({n_draws} draws, min-max; {n_episodes} episodes per task)", fontsize=8)
+    ax.set_xlim(left=0)
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, frameon=False)
+    _save(fig, path)
+
+
 def plot_latency(rows: list[tuple[str, float, float]], path: Path, title: str) -> None:
     """Horizontal bars of the median per-chunk latency with a line to the p95, rows (name, median ms, p95 ms)."""
     names, medians, p95s = zip(*rows, strict=True)
