@@ -290,8 +290,9 @@ def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Pat
             draw.mkdir(parents=True)
             dataset_root = training_dataset(entry, budget, out, bin_dir)
             start, started_at = time.perf_counter(), time.time()
-            # An equal-minutes draw also keeps its halfway checkpoint, for success against training minutes.
-            save_freq = max(1, steps // 2) if budget.minutes is not None else steps
+            # An equal-minutes draw also keeps its halfway checkpoint, for success against training minutes
+            # (lerobot-train saves every save_freq steps and at the last).
+            save_freq = (steps + 1) // 2 if budget.minutes is not None else steps
             cmd = _train_cmd(entry, budget, dataset_root, steps, seed, draw / "train", bin_dir, save_freq=save_freq)
             run_logged(cmd, draw / "train.log", TRAIN_ENV)
             # Each checkpoint's training minutes: its weights' write time since the trainer started.
