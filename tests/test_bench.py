@@ -57,8 +57,8 @@ def test_table_reports_the_mean_and_range_of_the_draws_and_each_draw_with_its_in
     success = {"validation": {"reach": [50.0, 100.0], "push": [25.0, 0.0]}, "test": {"reach": [75.0, 25.0], "push": [0.0, 0.0]}}
     rows = [{"label": "A", "success": success, "steps": 10, "train_min": 1.5}]
     text = table(rows, budget)
-    assert "| A | validation | 75.0 (50-100) | 12.5 (0-25) | 43.8 | 10 | 1.5 |" in text
-    assert "| A | test | 50.0 (25-75) | 0.0 (0-0) | 25.0 | 10 | 1.5 |" in text
+    assert "| A | validation | 75.0 (50-100) | 12.5 (0-25) | 43.8 (37.5-50.0) | 10 | 1.5 |" in text
+    assert "| A | test | 50.0 (25-75) | 0.0 (0-0) | 25.0 (12.5-37.5) | 10 | 1.5 |" in text
     assert "| A | 2 | validation | 100 [51, 100] | 0 [0, 49] |" in text  # the second draw, Wilson of 4/4 and 0/4
     assert "| A | 1 | test | 75 [30, 95] | 0 [0, 49] |" in text
     assert "10 steps at batch 2" in text and "per seed (1, 2)" in text and "on the validation seeds 9..12, test seeds 90..93" in text
@@ -82,8 +82,8 @@ def test_an_equal_minutes_table_gives_test_success_at_each_checkpoint_as_the_dra
              [(4.8, {"reach": 0.0, "push": 25.0}), (9.6, {"reach": 25.0, "push": 50.0})]]
     rows = [{"label": "A", "success": success, "steps": 10, "train_min": 10.0, "curve": curve}]
     text = table(rows, budget)
-    assert "| A | 5.0 | 25.0 (0-50) | 12.5 (0-25) | 18.8 |" in text
-    assert "| A | 10.0 | 50.0 (25-75) | 25.0 (0-50) | 37.5 |" in text
+    assert "| A | 5.0 | 25.0 (0-50) | 12.5 (0-25) | 18.8 (12.5-25.0) |" in text
+    assert "| A | 10.0 | 50.0 (25-75) | 25.0 (0-50) | 37.5 (37.5-37.5) |" in text
     assert "each checkpoint" not in table([{k: v for k, v in rows[0].items() if k != "curve"}], budget)
     plot_success_against_minutes(rows, ["reach", "push"], 4, tmp_path / "m.png", "t")
     assert (tmp_path / "m.png").stat().st_size > 0

@@ -15,6 +15,7 @@ import re
 import shutil
 import subprocess
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from statistics import mean
@@ -329,8 +330,13 @@ def _rate_with_interval(percent: float, n: int) -> str:
     return f"{percent:.0f} [{low:.0f}, {high:.0f}]"
 
 
-def _mean_and_range(rates: list[float]) -> str:
-    return f"{mean(rates):.1f} ({min(rates):.0f}-{max(rates):.0f})"
+def _mean_and_range(rates: list[float], range_digits: int = 0) -> str:
+    return f"{mean(rates):.1f} ({min(rates):.{range_digits}f}-{max(rates):.{range_digits}f})"
+
+
+def _task_mean_and_range(per_draw: list[Sequence[float]]) -> str:
+    """The mean over the tasks, per draw; then their mean and range (one decimal: targets compare these ranges)."""
+    return _mean_and_range([mean(rates) for rates in per_draw], range_digits=1)
 
 
 def table(rows: list[dict], budget: Budget) -> str:
@@ -343,8 +349,8 @@ def table(rows: list[dict], budget: Budget) -> str:
         (
             f"Same dataset (`{budget.dataset_repo_id}`), {length} at batch {budget.batch_size}, one training draw "
             f"per seed ({', '.join(map(str, budget.seeds))}); lerobot-eval on {budget.n_episodes} episodes per "
-            f"task on the {seed_sets}. Success %: the mean over the draws (their min-max). Random initial "
-            "weights for every vision encoder."
+            f"task on the {seed_sets}. Success %: the mean over the draws (their min-max); mean %: each draw's "
+            "mean over the tasks, then their mean (min-max). Random initial weights for every vision encoder."
         ),
         "",
         f"| policy | seeds | {' | '.join(f'{t} %' for t in tasks)} | mean % | steps | train min |",
@@ -353,8 +359,8 @@ def table(rows: list[dict], budget: Budget) -> str:
     for row in rows:
         for seed_set, per_task in row["success"].items():
             cells = " | ".join(_mean_and_range(per_task[t]) for t in tasks)
-            overall = mean(mean(per_task[t]) for t in tasks)
-            lines.append(f"| {row['label']} | {seed_set} | {cells} | {overall:.1f} | {row['steps']} | {row['train_min']:.1f} |")
+            overall = _task_mean_and_range(list(zip(*(per_task[t] for t in tasks), strict=True)))  # per draw
+            lines.append(f"| {row['label']} | {seed_set} | {cells} | {overall} | {row['steps']} | {row['train_min']:.1f} |")
     lines += [
         "",
         "Each draw, success % [Wilson 95% interval]:",
@@ -379,6 +385,6 @@ def table(rows: list[dict], budget: Budget) -> str:
         for row in curves:
             for points in zip(*row["curve"], strict=True):  # one (minutes, rates) per draw
                 cells = " | ".join(_mean_and_range([rates[t] for _, rates in points]) for t in tasks)
-                overall = mean(mean(rates[t] for t in tasks) for _, rates in points)
-                lines.append(f"| {row['label']} | {mean(m for m, _ in points):.1f} | {cells} | {overall:.1f} |")
+                overall = _task_mean_and_range([[rates[t] for t in tasks] for _, rates in points])
+                lines.append(f"| {row['label']} | {mean(m for m, _ in points):.1f} | {cells} | {overall} |")
     return "\n".join(lines)
