@@ -1,5 +1,6 @@
 """Plots of ctvam-bench: success per task and policy, latency per policy, learning curves."""
 
+import textwrap
 from pathlib import Path
 
 from lerobot_ctvam.extras import require_extra
@@ -51,7 +52,7 @@ def plot_success_against_minutes(rows: list[dict], tasks: list[str], n_episodes:
     ax.set_ylabel(f"test success %, mean of {', '.join(tasks)}\n({n_draws} draws, min-max; {n_episodes} episodes per task)", fontsize=8)
     ax.set_xlim(left=0)
     ax.set_ylim(0, 100)
-    ax.set_title(title, fontsize=10)
+    ax.set_title("\n".join(textwrap.wrap(title, 70)), fontsize=10)  # the figure is narrower than a bench's title
     ax.legend(fontsize=7, frameon=False)
     _save(fig, path)
 
