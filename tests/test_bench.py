@@ -2,6 +2,7 @@
 
 import argparse
 import dataclasses
+import importlib.metadata
 import json
 import os
 import subprocess
@@ -158,6 +159,13 @@ def test_write_section_replaces_only_its_own_markers(tmp_path):
     assert "old b" in text and "text" in text
     publish.write_section(doc, "c", publish.section("c", "ctvam-bench c", "| c |"))  # absent markers: appended
     assert doc.read_text().rstrip().endswith("<!-- /bench:c -->")
+
+
+def test_a_published_section_names_the_cpu_its_cores_and_the_lerobot_version():
+    block = publish.section("a", "ctvam-bench a", "| a |")
+    assert f"LeRobot {importlib.metadata.version('lerobot')}" in block and f", {os.cpu_count()} cores," in block
+    if "cpu family" in Path("/proc/cpuinfo").read_text():  # Linux x86_64: the model name, its family and model
+        assert "(family " in block and "x86_64" not in block
 
 
 def test_tables_go_to_the_output_dir_and_docs_only_when_asked(tmp_path):

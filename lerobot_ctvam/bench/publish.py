@@ -1,16 +1,32 @@
 """Where a bench's table goes: OUTPUT_DIR/<bench>/table.md with the command and machine, and with
 ``--docs`` the bench's section of a markdown file (between markers) plus its plots."""
 
+import os
 import platform
 import re
 import shutil
+from importlib.metadata import version
 from pathlib import Path
 
 import torch
 
 
+def cpu_name() -> str:
+    """The CPU's model name with its family and model (Linux's /proc/cpuinfo; elsewhere the architecture), and
+    its cores: the hosts here change between sessions, and a figure is only read against its CPU."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    fields = {key.strip(): value.strip() for key, _, value in (line.partition(":") for line in lines)}
+    name = fields.get("model name", platform.machine())
+    family = f" (family {fields['cpu family']} model {fields['model']})" if "cpu family" in fields and "model" in fields else ""
+    return f"{name}{family}, {os.cpu_count()} cores"
+
+
 def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+    return (f"{cpu_name()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}, "
+            f"LeRobot {version('lerobot')}")
 
 
 def section(name: str, command: str, table: str) -> str:
