@@ -13,6 +13,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from lerobot_ctvam.stats import wilson_interval
 
+
+def _means_and_spread(draws: list[list[float]]) -> tuple[list[float], list[list[float]]]:
+    """Per point, the draws' mean, and error bars from the lowest draw to the highest (matplotlib's yerr)."""
+    means = [sum(d) / len(d) for d in draws]
+    return means, [[m - min(d) for m, d in zip(means, draws, strict=True)], [max(d) - m for m, d in zip(means, draws, strict=True)]]
+
+
 def plot_success(rows: list[dict], tasks: list[str], seed_set: str, n_episodes: int, path: Path, title: str) -> None:
     """Grouped bars on one seed set: per task and row, the mean success % over the training draws, a bar from
     the lowest draw to the highest, and a dot per draw (rows as ``budget.train_and_eval`` returns them)."""
@@ -21,8 +28,7 @@ def plot_success(rows: list[dict], tasks: list[str], seed_set: str, n_episodes: 
     for i, row in enumerate(rows):
         xs = [t + (i - (len(rows) - 1) / 2) * width for t in range(len(tasks))]
         draws = [row["success"][seed_set][task] for task in tasks]
-        means = [sum(d) / len(d) for d in draws]
-        spread = [[m - min(d) for m, d in zip(means, draws, strict=True)], [max(d) - m for m, d in zip(means, draws, strict=True)]]
+        means, spread = _means_and_spread(draws)
         ax.bar(xs, means, width, yerr=spread, capsize=2, error_kw={"linewidth": 0.8}, alpha=0.85, label=row["label"])
         for x, d in zip(xs, draws, strict=True):
             ax.plot([x] * len(d), d, "o", markersize=2.5, color="black", alpha=0.6, zorder=3)
@@ -44,8 +50,7 @@ def plot_success_against_minutes(rows: list[dict], tasks: list[str], n_episodes:
         by_checkpoint = list(zip(*row["curve"], strict=True))  # per checkpoint: one (minutes, rates) per draw
         minutes = [sum(m for m, _ in points) / len(points) for points in by_checkpoint]
         draws = [[sum(rates[t] for t in tasks) / len(tasks) for _, rates in points] for points in by_checkpoint]
-        means = [sum(d) / len(d) for d in draws]
-        spread = [[m - min(d) for m, d in zip(means, draws, strict=True)], [max(d) - m for m, d in zip(means, draws, strict=True)]]
+        means, spread = _means_and_spread(draws)
         ax.errorbar(minutes, means, yerr=spread, marker="o", capsize=3, label=row["label"])
     n_draws = len(rows[0]["curve"])
     ax.set_xlabel("training minutes (the same machine, the same run)")
