@@ -92,7 +92,7 @@ def test_an_equal_minutes_table_gives_test_success_at_each_checkpoint_as_the_dra
 
 def test_the_headline_recipe_learns_from_pixels_alone_and_the_position_target_is_its_own_row():
     assert not any("aux_target_key" in arg for arg in POLICIES["ctvam"].train_args)
-    assert POLICIES["ctvam"] == RECIPES["plan40"] and ABLATIONS["tars"].train_args == RECIPES["pixels"].train_args
+    assert POLICIES["ctvam"] == RECIPES["plan40"] and ABLATIONS["tars"].train_args == RECIPES["plan40"].train_args
     assert set(RECIPES["aux"].train_args) - set(RECIPES["pixels"].train_args) == {f"--policy.aux_target_key={OBS_ENV_STATE}"}
     # One change a row, against its parent: pixels alone by default; a longer chunk against the plan target
     # (its horizon then a multiple of the chunk, which follows from the chunk).

@@ -45,6 +45,7 @@ class Entry:
 _PIXELS = ["--policy.type=ctvam", "--policy.preset=small"]
 _CHUNK24 = [*_PIXELS, "--policy.chunk_size=24", "--policy.plan_target_horizon=48"]
 _MASKED = "--policy.do_mask_loss_for_padding=true"
+_MAIN_JOB = [*_PIXELS, "--policy.plan_target_horizon=40"]
 RECIPES = {
     "pixels": Entry("CT-VAM (small), pixels alone", _PIXELS),
     # The sim-only block and goal positions as a training target (a real robot's dataset has none).
@@ -65,7 +66,7 @@ RECIPES = {
     "noise1": Entry("CT-VAM (small), pixels alone, sampled from U[-1, 1]", [*_PIXELS, "--policy.inference_noise_scale=1.0"]),
     # A target from the demonstrations' own actions in place of the sim's positions: the mean action of each
     # window of 8 over the 32 steps after the chunk (where the arm goes next: to the block, then the goal).
-    "plan40": Entry("CT-VAM (small), pixels alone, plan target to 40 steps", [*_PIXELS, "--policy.plan_target_horizon=40"]),
+    "plan40": Entry("CT-VAM (small), pixels alone, plan target to 40 steps", _MAIN_JOB),
     # A chunk of 16 of which 8 run (n_action_steps stays 8): each chunk says where the motion goes beyond what
     # runs, and the engines' joins keep 8 or more actions at delays of 6 and 8, where a chunk of 8 runs dry.
     "chunk16": Entry("CT-VAM (small), pixels alone, chunk 16, 8 executed", [*_PIXELS, "--policy.chunk_size=16"]),
@@ -142,15 +143,15 @@ POLICIES = {
     ),
 }
 
-# The paper's ablations from pixels alone, each one switch away from the default CT-VAM (TARS, N_q = 32,
-# learnable queries).
+# The paper's ablations on the main job's recipe (pixels alone, the plan target), each one switch away from
+# its default CT-VAM (TARS, N_q = 32, learnable queries).
 ABLATIONS = {
-    "tars": Entry("TARS, N_q=32 (default)", _PIXELS),
-    "shared_softmax": Entry("shared softmax", [*_PIXELS, "--policy.attention=shared_softmax"]),
-    "nq4": Entry("N_q=4", [*_PIXELS, "--policy.num_action_queries=4"]),
-    "nq64": Entry("N_q=64", [*_PIXELS, "--policy.num_action_queries=64"]),
-    "fixed_queries": Entry("fixed queries", [*_PIXELS, "--policy.learnable_action_queries=false"]),
-    "plain": Entry("no TARS (plain flow matching)", [*_PIXELS, "--policy.attention=plain"]),
+    "tars": Entry("TARS, N_q=32 (default)", _MAIN_JOB),
+    "shared_softmax": Entry("shared softmax", [*_MAIN_JOB, "--policy.attention=shared_softmax"]),
+    "nq4": Entry("N_q=4", [*_MAIN_JOB, "--policy.num_action_queries=4"]),
+    "nq64": Entry("N_q=64", [*_MAIN_JOB, "--policy.num_action_queries=64"]),
+    "fixed_queries": Entry("fixed queries", [*_MAIN_JOB, "--policy.learnable_action_queries=false"]),
+    "plain": Entry("no TARS (plain flow matching)", [*_MAIN_JOB, "--policy.attention=plain"]),
 }
 
 # Recipes are chosen on the validation seeds and reported on the test seeds, which no choice used; the
