@@ -22,7 +22,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 from lerobot_ctvam.bench import learning_curve, publish
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, RECIPES, Budget, step_seconds, table, training_dataset
-from lerobot_ctvam.bench.delays import cell_figures, served_checkpoint
+from lerobot_ctvam.bench.delays import cell_figures, served_checkpoint, terminal_fault
 from lerobot_ctvam.bench.latency import bf16_emulated, matmul_peak, openvino_matmul_gflops, torch_matmul_gflops
 from lerobot_ctvam.bench.plots import plot_latency, plot_success, plot_success_against_minutes
 from lerobot_ctvam.envs.record import RecordConfig, record
@@ -227,6 +227,29 @@ def test_a_ctvam_eval_async_cell_holds_only_beyond_the_cold_start_as_fetch_sim_c
     assert figures["held_pct"] == pytest.approx(1.0) and figures["successes"] == 24
 
 
+def test_a_rollout_that_lerobot_stopped_early_is_named_with_its_fault(tmp_path):
+    """A cell whose rollout LeRobot ended before its duration (fewer episodes than asked) says why, in the
+    lines lerobot-rollout 0.7.1 logs; a run that ended on time has no fault."""
+    log = tmp_path / "cell.log"
+    log.write_text(
+        "INFO 2026-12-25 01:35:15 etch_sim.py:166 fetch_sim: 13/15 episodes solved (push); 0 held steps of 388\n"
+        "ERROR 2026-12-25 01:35:15 _rollout.py:283 Rollout ended by a terminal fault: Active motion buffer "
+        "exhausted: action starvation grace expired\n"
+    )
+    assert terminal_fault(log) == "Active motion buffer exhausted: action starvation grace expired"
+    log.write_text(
+        "ERROR 2026-12-25 01:54:55 _rollout.py:283 Rollout ended by a terminal fault: Traceback (most recent call last):\n"
+        '  File "lerobot/transport/protocol/envelope.py", line 156, in raise_peer_error\n'
+        "    raise ProtocolError(code, message, details=details)\n"
+        "lerobot.transport.protocol.envelope.ProtocolError: Invalid RTC delay\n\n"
+        "INFO 2026-12-25 01:54:56 ies/base.py:102 Base strategy teardown complete\n"
+    )
+    assert terminal_fault(log) == "lerobot.transport.protocol.envelope.ProtocolError: Invalid RTC delay"
+    log.write_text("INFO 2026-12-25 01:35:15 _rollout.py:285 Rollout finished\n")
+    assert terminal_fault(log) is None
+    assert terminal_fault(tmp_path / "missing.log") is None
+
+
 @pytest.mark.slow
 def test_the_delay_sweep_runs_through_the_policy_server(tmp_path):
     """`ctvam-bench delays` end to end on a tiny checkpoint: one short cell through lerobot-policy-server and its
@@ -236,12 +259,13 @@ def test_the_delay_sweep_runs_through_the_policy_server(tmp_path):
         [
             str(Path(sys.executable).with_name("ctvam-bench")), "delays", f"--policy.path={checkpoint}", "--tasks", "push",
             "--delays", "1", "--joins", "fci", "--runtimes", "server", "--episodes", "1", "--image_size", "32",
-            "--fps", "5", f"--output_dir={tmp_path / 'bench'}",  # 200 ms periods: a slow CI host stays under H
+            "--fps", "5", "--queue_threshold", "4", f"--output_dir={tmp_path / 'bench'}",  # 200 ms periods: a slow CI host stays under H
         ],
         capture_output=True, text=True, timeout=400, env={**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"},
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
     points = json.loads((tmp_path / "bench" / "delays" / "delays.json").read_text())
-    assert [(p["runtime"], p["delay"]) for p in points] == [("server", 1)]
+    assert [(p["runtime"], p["delay"], p["queue_threshold"]) for p in points] == [("server", 1, 4)]
+    assert (tmp_path / "bench" / "delays" / "push_server_fci_d1_q4.json").exists()
     assert all(p["episodes"] >= 1 for p in points), points
     assert (tmp_path / "bench" / "delays" / "img" / "delays_push.png").stat().st_size > 0

@@ -10,11 +10,16 @@ The default rate is 10 Hz, so that the sim's own step (tens of ms with the CPU r
 delay in actions means the same at any rate, since the sim advances one step per action. Runtimes:
 
 * ``rtc``: ``lerobot-rollout --robot.type=fetch_sim --inference.type=rtc`` (LeRobot's RTC engine, in-process,
-  its default ``--inference.queue_threshold``);
+  its default ``--inference.queue_threshold`` of 30 actions);
 * ``server``: ``lerobot-policy-server`` in ``rtc_guided`` and ``lerobot-rollout --inference.type=remote`` as
   its client, the client refilling at the actions LeRobot's default 0.5 s holds at 25 Hz;
 * ``sync``: ``lerobot-rollout --inference.type=sync`` (each chunk whole, then wait: the reference);
 * ``eval_async``: ``ctvam-eval-async`` with the same added latency and K_ov = d.
+
+``--queue_threshold N`` has both ask for the next chunk only when N actions are left (the RTC engine's
+``--inference.queue_threshold``, the client's ``--inference.refill_seconds`` of N periods), where LeRobot's
+defaults, above a chunk of 8, ask again as soon as a chunk arrives (``ctvam-eval-async`` keeps its own
+schedule: the next chunk when K_ov actions are left).
 
 Every run goes on until ``--episodes`` episodes have finished (solved starts are drawn again); its table
 row gives honest success with the Wilson interval, held steps (periods without a command: the exposed
@@ -23,6 +28,7 @@ stall), commands per second and the action jump (the largest change of a command
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -50,6 +56,11 @@ BIN = Path(sys.executable).parent
 
 def added_latency_s(delay: int, fps: int) -> float:
     return (delay - 0.5) / fps
+
+
+def refill_actions(args) -> float:
+    """How many queued actions make the client ask for the next chunk."""
+    return DEFAULT_REFILL_ACTIONS if args.queue_threshold is None else args.queue_threshold
 
 
 def fetch_sim_rollout(args, task: str, results: Path, duration_s: float, *options: str) -> list[str]:
@@ -105,7 +116,7 @@ def run_served(args, checkpoint: Path, client: list[str], log: Path) -> None:
         remote = [
             "--inference.type=remote", f"--inference.endpoint=tcp/127.0.0.1:{port}", "--inference.deployment=ctvam_bench",
             f"--inference.semantics={SEMANTICS}", "--inference.mode=rtc_guided",
-            f"--inference.refill_seconds={DEFAULT_REFILL_ACTIONS / args.fps}",
+            f"--inference.refill_seconds={refill_actions(args) / args.fps}",
         ]  # fmt: skip
         run_logged([*client, *remote], log)
     finally:
@@ -116,9 +127,26 @@ def run_served(args, checkpoint: Path, client: list[str], log: Path) -> None:
             process.kill()
 
 
+def cell_name(args, task: str, runtime: str, join: str, delay: int) -> str:
+    return f"{task}_{runtime}_{join}_d{delay}" + ("" if args.queue_threshold is None else f"_q{args.queue_threshold}")
+
+
+# lerobot-rollout's last word on a rollout it stopped; a traceback after it ends with the exception's line.
+TERMINAL_FAULT = re.compile(r"Rollout ended by a terminal fault: (.*(?:\n(?![A-Z]+ \d{4}-).*)*)")
+
+
+def terminal_fault(log: Path) -> str | None:
+    """LeRobot's reason when a rollout stopped before its duration (e.g. a chunk that came too late)."""
+    faults = TERMINAL_FAULT.findall(log.read_text()) if log.exists() else []
+    if not faults:
+        return None
+    lines = [line.strip() for line in faults[-1].splitlines() if line.strip()]
+    return lines[-1] if lines[0].startswith("Traceback") else lines[0]
+
+
 def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) -> dict:
     """One (task, runtime, join, delay) run on the simulated robot; its summary (episodes, successes, ...)."""
-    name = f"{task}_{runtime}_{join}_d{delay}"
+    name = cell_name(args, task, runtime, join, delay)
     results = out / f"{name}.json"
     if results.exists():  # resumable
         return cell_figures(json.loads(results.read_text())["summary"])
@@ -138,6 +166,19 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
         (row,) = json.loads((eval_dir / "eval_async_info.json").read_text())["results"][task].values()
         results.write_text(json.dumps({"summary": row}, indent=2))
         return cell_figures(row)
+    try:
+        run_rollout(args, task, runtime, join, delay, out, name, latency)
+    except RuntimeError:
+        # LeRobot stopped the rollout on a fault after some episodes (fetch_sim wrote them): the cell keeps
+        # them and the table names the fault; the sweep goes on.
+        if not (results.exists() and terminal_fault(out / f"{name}.log")):
+            raise
+    return cell_figures(json.loads(results.read_text())["summary"])
+
+
+def run_rollout(args, task: str, runtime: str, join: str, delay: int, out: Path, name: str, latency: float) -> None:
+    """lerobot-rollout on the simulated robot, through the RTC engine, the policy server or the sync engine."""
+    results = out / f"{name}.json"
     # Episodes of up to EPISODE_LENGTH periods, each after its first chunk (a cold start), and the warm-up.
     duration = args.episodes * (EPISODE_LENGTH + delay) / args.fps * 1.15 + 10
     if runtime == "server":
@@ -152,8 +193,9 @@ def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) ->
         ]  # fmt: skip
         if runtime == "rtc":
             policy.append(f"--policy.inpainting={join}")
+            if args.queue_threshold is not None:
+                policy.append(f"--inference.queue_threshold={args.queue_threshold}")
         run_logged(fetch_sim_rollout(args, task, results, duration, *policy, f"--inference.type={runtime}"), out / f"{name}.log")
-    return cell_figures(json.loads(results.read_text())["summary"])
 
 
 def cell_figures(summary: dict) -> dict:
@@ -180,8 +222,9 @@ def bench_delays(args) -> str:
     cells = [
         (task, r, j, d) for task in args.tasks for r in args.runtimes for j in (["-"] if r == "sync" else args.joins) for d in args.delays
     ]  # fmt: skip
+    threshold = "LeRobot's default queue thresholds" if args.queue_threshold is None else f"a queue threshold of {args.queue_threshold} actions"
     rows = [
-        f"{', '.join(args.tasks)} at {args.fps} Hz in real time, at least {args.episodes} finished episodes per cell from seed "
+        f"{', '.join(args.tasks)} at {args.fps} Hz in real time, {threshold}, at least {args.episodes} finished episodes per cell from seed "
         f"{args.seed}; checkpoint `{Path(args.policy_path).name}`. d: the inference delay in actions, held by an added latency "
         "of (d - 1/2) periods. Held steps: periods without a command (ctvam-eval-async: its exposed stall S - L0 over T). Action jump: the "
         "largest change of a command over one step (max norm, commands in [-1, 1]).",
@@ -192,11 +235,15 @@ def bench_delays(args) -> str:
     points = []
     for task, runtime, join, delay in tqdm(cells, desc="delays", unit="run"):
         s = run_cell(args, task, runtime, join, delay, out)
+        fault = terminal_fault(out / f"{cell_name(args, task, runtime, join, delay)}.log")
         hz = "-" if s["commands_hz"] is None else f"{s['commands_hz']:.1f}"
         jumps = "-" if s["jump_mean"] is None else f"{s['jump_mean']:.3f}/{s['jump_max']:.3f}"
         success = format_success(s["successes"], s["episodes"]) if s["episodes"] else "no episode finished"
+        if fault:
+            success += f", then LeRobot stopped the run: {fault}"
+            tqdm.write(f"{task} {runtime} {join} d={delay}: the rollout stopped after {s['episodes']} episodes: {fault}")
         rows.append(f"| {task} | {runtime} | {join} | {delay} | {success} | {s['held_pct']:.1f} | {hz} | {jumps} |")
-        points.append({"task": task, "runtime": runtime, "join": join, "delay": delay, **s})
+        points.append({"task": task, "runtime": runtime, "join": join, "delay": delay, "queue_threshold": args.queue_threshold, "fault": fault, **s})
     (out / "delays.json").write_text(json.dumps(points, indent=2))
     for task in args.tasks:
         plot = out / "img" / f"delays_{task}.png"
@@ -215,5 +262,6 @@ def add_delays_args(sub) -> None:
     p.add_argument("--episodes", type=int, default=30, help="finished episodes per cell")
     p.add_argument("--fps", type=int, default=10, help="the wall-clock control rate of the simulated robot (see above)")
     p.add_argument("--seed", type=int, default=1000, help="first episode's seed (beyond the recorded ones)")
+    p.add_argument("--queue_threshold", type=int, default=None, help="ask for a chunk when this many actions are left (default: LeRobot's)")
     p.add_argument("--image_size", type=int, default=96, help="camera frames, as the policy was trained on")
     p.add_argument("--output_dir", default="outputs/bench", help="runs go to OUTPUT_DIR/delays")
