@@ -145,35 +145,40 @@ def terminal_fault(log: Path) -> str | None:
 
 
 def run_cell(args, task: str, runtime: str, join: str, delay: int, out: Path) -> dict:
-    """One (task, runtime, join, delay) run on the simulated robot; its summary (episodes, successes, ...)."""
+    """One (task, runtime, join, delay) run on the simulated robot; its figures (episodes, successes, ...) and
+    the fault LeRobot stopped it on, if any."""
     name = cell_name(args, task, runtime, join, delay)
-    results = out / f"{name}.json"
-    if results.exists():  # resumable
-        return cell_figures(json.loads(results.read_text())["summary"])
-    latency = added_latency_s(delay, args.fps)
-    if runtime == "eval_async":
-        eval_dir = out / name
-        run_logged(
-            [
-                str(BIN / "ctvam-eval-async"), f"--policy.path={args.policy_path}",
-                f"--policy.simulated_latency_s={latency}", f"--policy.inference_backend={PINNED_BACKEND}",
-                "--env.type=fetch", f"--env.task={task}",
-                f"--eval.n_episodes={args.episodes}", "--eval.batch_size=1", f"--modes=[{'async' if join == 'none' else join}]",
-                f"--control_period_s={1 / args.fps}", f"--overlap={delay}", f"--seed={args.seed}", f"--output_dir={eval_dir}",
-            ],
-            out / f"{name}.log",
-        )  # fmt: skip
-        (row,) = json.loads((eval_dir / "eval_async_info.json").read_text())["results"][task].values()
-        results.write_text(json.dumps({"summary": row}, indent=2))
-        return cell_figures(row)
-    try:
-        run_rollout(args, task, runtime, join, delay, out, name, latency)
-    except RuntimeError:
-        # LeRobot stopped the rollout on a fault after some episodes (fetch_sim wrote them): the cell keeps
-        # them and the table names the fault; the sweep goes on.
-        if not (results.exists() and terminal_fault(out / f"{name}.log")):
-            raise
-    return cell_figures(json.loads(results.read_text())["summary"])
+    results, log = out / f"{name}.json", out / f"{name}.log"
+    if not results.exists():  # resumable
+        latency = added_latency_s(delay, args.fps)
+        if runtime == "eval_async":
+            run_eval_async(args, task, join, delay, out, name, latency)
+        else:
+            try:
+                run_rollout(args, task, runtime, join, delay, out, name, latency)
+            except RuntimeError:
+                # LeRobot stopped the rollout on a fault after some episodes (fetch_sim wrote them): the cell
+                # keeps them and the table names the fault; the sweep goes on.
+                if not (results.exists() and terminal_fault(log)):
+                    raise
+    return {**cell_figures(json.loads(results.read_text())["summary"]), "fault": terminal_fault(log)}
+
+
+def run_eval_async(args, task: str, join: str, delay: int, out: Path, name: str, latency: float) -> None:
+    """ctvam-eval-async with the same added latency and K_ov = d; its row saved as the cell's summary."""
+    eval_dir = out / name
+    run_logged(
+        [
+            str(BIN / "ctvam-eval-async"), f"--policy.path={args.policy_path}",
+            f"--policy.simulated_latency_s={latency}", f"--policy.inference_backend={PINNED_BACKEND}",
+            "--env.type=fetch", f"--env.task={task}",
+            f"--eval.n_episodes={args.episodes}", "--eval.batch_size=1", f"--modes=[{'async' if join == 'none' else join}]",
+            f"--control_period_s={1 / args.fps}", f"--overlap={delay}", f"--seed={args.seed}", f"--output_dir={eval_dir}",
+        ],
+        out / f"{name}.log",
+    )  # fmt: skip
+    (row,) = json.loads((eval_dir / "eval_async_info.json").read_text())["results"][task].values()
+    (out / f"{name}.json").write_text(json.dumps({"summary": row}, indent=2))
 
 
 def run_rollout(args, task: str, runtime: str, join: str, delay: int, out: Path, name: str, latency: float) -> None:
@@ -235,7 +240,7 @@ def bench_delays(args) -> str:
     points = []
     for task, runtime, join, delay in tqdm(cells, desc="delays", unit="run"):
         s = run_cell(args, task, runtime, join, delay, out)
-        fault = terminal_fault(out / f"{cell_name(args, task, runtime, join, delay)}.log")
+        fault = s["fault"]
         hz = "-" if s["commands_hz"] is None else f"{s['commands_hz']:.1f}"
         jumps = "-" if s["jump_mean"] is None else f"{s['jump_mean']:.3f}/{s['jump_max']:.3f}"
         success = format_success(s["successes"], s["episodes"]) if s["episodes"] else "no episode finished"
@@ -243,7 +248,7 @@ def bench_delays(args) -> str:
             success += f", then LeRobot stopped the run: {fault}"
             tqdm.write(f"{task} {runtime} {join} d={delay}: the rollout stopped after {s['episodes']} episodes: {fault}")
         rows.append(f"| {task} | {runtime} | {join} | {delay} | {success} | {s['held_pct']:.1f} | {hz} | {jumps} |")
-        points.append({"task": task, "runtime": runtime, "join": join, "delay": delay, "queue_threshold": args.queue_threshold, "fault": fault, **s})
+        points.append({"task": task, "runtime": runtime, "join": join, "delay": delay, "queue_threshold": args.queue_threshold, **s})
     (out / "delays.json").write_text(json.dumps(points, indent=2))
     for task in args.tasks:
         plot = out / "img" / f"delays_{task}.png"
