@@ -1,4 +1,5 @@
-"""Success rates with their uncertainty: the Wilson score interval of a binomial proportion."""
+"""Success rates with their uncertainty: the Wilson score interval of a binomial proportion, and the exact
+McNemar test of two settings run from the same starts."""
 
 import math
 
@@ -25,3 +26,13 @@ def format_success(successes: int, n: int) -> str:
     """'42.0% [29.4, 55.8] (21/50)': the rate, its 95% interval and the counts."""
     low, high = wilson_interval(successes, n)
     return f"{100 * successes / n:.1f}% [{100 * low:.1f}, {100 * high:.1f}] ({successes}/{n})"
+
+
+def mcnemar_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of two settings run from the same seeds: only_a episodes succeeded with
+    the first alone, only_b with the second alone (the episodes both solved or both failed say nothing of which
+    is better). Under no difference each discordant episode goes either way with probability 1/2."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"Episode counts must be >= 0, got {only_a} and {only_b}.")
+    n, k = only_a + only_b, min(only_a, only_b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)

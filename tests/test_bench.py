@@ -22,7 +22,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 from lerobot_ctvam.bench import learning_curve, publish
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.bench.budget import ABLATIONS, POLICIES, RECIPES, Budget, step_seconds, table, training_dataset
-from lerobot_ctvam.bench.delays import cell_figures, served_checkpoint, terminal_fault
+from lerobot_ctvam.bench.delays import cell_figures, paired_rows, served_checkpoint, terminal_fault
 from lerobot_ctvam.bench.latency import bf16_emulated, matmul_peak, openvino_matmul_gflops, torch_matmul_gflops
 from lerobot_ctvam.bench.plots import plot_latency, plot_success, plot_success_against_minutes
 from lerobot_ctvam.envs.record import RecordConfig, record
@@ -248,6 +248,22 @@ def test_a_rollout_that_lerobot_stopped_early_is_named_with_its_fault(tmp_path):
     log.write_text("INFO 2026-12-25 01:35:15 _rollout.py:285 Rollout finished\n")
     assert terminal_fault(log) is None
     assert terminal_fault(tmp_path / "missing.log") is None
+
+
+def test_joins_are_paired_with_the_leftover_ignored_on_the_seeds_both_ran(tmp_path):
+    """Cells end after different episodes (solved starts are drawn again): only seeds both ran are compared."""
+
+    def cell(name: str, successes: dict[int, bool]) -> None:
+        episodes = [{"seed": seed, "success": ok} for seed, ok in successes.items()]
+        (tmp_path / f"{name}.json").write_text(json.dumps({"summary": {}, "episodes": episodes}))
+
+    cell("push_rtc_fci_d1_q4", {1: True, 2: True, 3: False, 5: True})
+    cell("push_rtc_none_d1_q4", {1: True, 2: False, 3: True, 4: True})
+    cell("push_rtc_fci_d2_q4", {1: True, 2: True})
+    cell("push_rtc_none_d2_q4", {1: False, 2: False})
+    args = argparse.Namespace(tasks=["push"], runtimes=["rtc", "eval_async"], joins=["none", "fci"], delays=[1, 2], queue_threshold=4)
+    header, rule, row = paired_rows(args, tmp_path)
+    assert row == "| push | rtc | fci | 5 | 4 / 2 | 3 / 1 | 0.625 |"
 
 
 @pytest.mark.slow

@@ -2,7 +2,7 @@
 
 import pytest
 
-from lerobot_ctvam.stats import format_success, wilson_interval
+from lerobot_ctvam.stats import format_success, mcnemar_p, wilson_interval
 
 
 def test_wilson_interval_matches_known_values_and_edges():
@@ -18,3 +18,12 @@ def test_bad_counts_are_refused():
         wilson_interval(0, 0)
     with pytest.raises(ValueError, match="successes"):
         wilson_interval(6, 5)
+
+
+def test_mcnemar_p_is_the_exact_two_sided_binomial_of_the_discordant_episodes():
+    assert mcnemar_p(28, 13) == pytest.approx(0.02753, abs=1e-4)  # scipy.stats.binomtest(13, 41).pvalue
+    assert mcnemar_p(13, 28) == mcnemar_p(28, 13)
+    assert mcnemar_p(5, 0) == pytest.approx(2 / 32)
+    assert mcnemar_p(0, 0) == 1.0 and mcnemar_p(4, 5) == 1.0
+    with pytest.raises(ValueError, match=">= 0"):
+        mcnemar_p(-1, 3)

@@ -17,13 +17,17 @@ delay in actions means the same at any rate, since the sim advances one step per
 * ``eval_async``: ``ctvam-eval-async`` with the same added latency and K_ov = d.
 
 ``--queue_threshold N`` has both ask for the next chunk only when N actions are left (the RTC engine's
-``--inference.queue_threshold``, the client's ``--inference.refill_seconds`` of N periods), where LeRobot's
-defaults, above a chunk of 8, ask again as soon as a chunk arrives (``ctvam-eval-async`` keeps its own
-schedule: the next chunk when K_ov actions are left).
+``--inference.queue_threshold``, with its ``--inference.rtc.execution_horizon`` at N too, the client's
+``--inference.refill_seconds`` of N periods), where LeRobot's defaults, above a chunk of 8, ask again as soon
+as a chunk arrives (``ctvam-eval-async`` keeps its own schedule: the next chunk when K_ov actions are left).
 
 Every run goes on until ``--episodes`` episodes have finished (solved starts are drawn again); its table
 row gives honest success with the Wilson interval, held steps (periods without a command: the exposed
-stall), commands per second and the action jump (the largest change of a command over one step).
+stall), commands per second and the action jump (the largest change of a command over one step). Every cell
+starts its episodes from the same seeds, so a second table sets each join against the leftover ignored on
+the episodes both ran from the same start, pooled over the delays: which of them only one solved, and the
+exact McNemar p-value of that split (the Wilson intervals of two cells overlap long before such a split is
+chance).
 """
 
 import json
@@ -43,7 +47,7 @@ from lerobot_ctvam.bench.budget import run_logged
 from lerobot_ctvam.bench.plots import plot_success_against_delay
 from lerobot_ctvam.envs.fetch_sim import ACTION_FEATURE, SEMANTICS, observation_features
 from lerobot_ctvam.envs.fetch_spec import EPISODE_LENGTH, TASK_DESCRIPTIONS
-from lerobot_ctvam.stats import format_success
+from lerobot_ctvam.stats import format_success, mcnemar_p
 
 RUNTIMES = ("rtc", "server", "sync", "eval_async")
 DEFAULT_REFILL_ACTIONS = 0.5 * 25  # lerobot-rollout --inference.type=remote refills at 0.5 s: 12.5 actions at 25 Hz
@@ -199,7 +203,9 @@ def run_rollout(args, task: str, runtime: str, join: str, delay: int, out: Path,
         if runtime == "rtc":
             policy.append(f"--policy.inpainting={join}")
             if args.queue_threshold is not None:
-                policy.append(f"--inference.queue_threshold={args.queue_threshold}")
+                # LeRobot's RTC guidance weights a leftover of its execution horizon (default 10), padded with
+                # copies of the last action: at a threshold of N the real leftover is N actions.
+                policy += [f"--inference.queue_threshold={args.queue_threshold}", f"--inference.rtc.execution_horizon={args.queue_threshold}"]
         run_logged(fetch_sim_rollout(args, task, results, duration, *policy, f"--inference.type={runtime}"), out / f"{name}.log")
 
 
@@ -219,6 +225,39 @@ def cell_figures(summary: dict) -> dict:
         "held_pct": 100 * summary["held_steps"] / max(summary["steps"], 1), "commands_hz": summary["commands_hz"],
         "jump_mean": summary["action_jump_mean"], "jump_max": summary["action_jump_max"],
     }  # fmt: skip
+
+
+def episode_successes(results: Path) -> dict[int, bool]:
+    """{seed: success} of a lerobot-rollout cell (fetch_sim writes each episode; ctvam-eval-async only a summary)."""
+    return {e["seed"]: e["success"] for e in json.loads(results.read_text()).get("episodes", [])}
+
+
+def shared_starts(args, out: Path, task: str, runtime: str, join: str) -> list[tuple[bool, bool]]:
+    """(solved with the join, solved with ``none``) for each start both cells ran, over the delays."""
+    pairs = []
+    for delay in args.delays:
+        ours, theirs = (episode_successes(out / f"{cell_name(args, task, runtime, j, delay)}.json") for j in (join, "none"))
+        pairs += [(ours[seed], theirs[seed]) for seed in ours.keys() & theirs.keys()]
+    return pairs
+
+
+def paired_rows(args, out: Path) -> list[str]:
+    """Each join against ``none`` on the episodes both cells ran from the same seed, pooled over the delays."""
+    rows = [
+        "| task | runtime | join | episodes from shared seeds | solved, join / none | solved by the join alone / by none alone | McNemar p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task in args.tasks:
+        for runtime in (r for r in args.runtimes if r in ("rtc", "server")):
+            for join in (j for j in args.joins if j != "none"):
+                if not (pairs := shared_starts(args, out, task, runtime, join)):
+                    continue
+                only, only_none = sum(a and not b for a, b in pairs), sum(b and not a for a, b in pairs)
+                p = mcnemar_p(only, only_none)
+                p_text = "< 0.001" if p < 0.001 else f"{p:.3f}"
+                solved = f"{sum(a for a, _ in pairs)} / {sum(b for _, b in pairs)}"
+                rows.append(f"| {task} | {runtime} | {join} | {len(pairs)} | {solved} | {only} / {only_none} | {p_text} |")
+    return rows if len(rows) > 2 else []
 
 
 def bench_delays(args) -> str:
@@ -250,6 +289,9 @@ def bench_delays(args) -> str:
         rows.append(f"| {task} | {runtime} | {join} | {delay} | {success} | {s['held_pct']:.1f} | {hz} | {jumps} |")
         points.append({"task": task, "runtime": runtime, "join": join, "delay": delay, "queue_threshold": args.queue_threshold, **s})
     (out / "delays.json").write_text(json.dumps(points, indent=2))
+    if "none" in args.joins and (paired := paired_rows(args, out)):
+        delays = ", ".join(map(str, args.delays))
+        rows += ["", f"Each join against the leftover ignored on the same starts, d = {delays} pooled:", "", *paired]
     for task in args.tasks:
         plot = out / "img" / f"delays_{task}.png"
         plot_success_against_delay([p for p in points if p["task"] == task], plot, f"CT-VAM on {task}: success against the inference delay")
