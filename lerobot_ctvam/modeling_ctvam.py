@@ -352,6 +352,11 @@ class CTVAMPolicy(PreTrainedPolicy):
             self._openvino = {}  # converted from the weights of its time: training changes them
         return self
 
+    def _to_eval(self) -> None:
+        """eval() where needed: it walks all ~4000 modules of the paper preset, 3 ms a chunk."""
+        if self.training:
+            self.eval()
+
     def _runtime(self) -> OpenVINOCTVAM | None:
         """The backend that samples (None: the torch module), converted on first use. `auto` is measured
         when a checkpoint loads (`prepare_backend`); until then, as in training, whose weights change
@@ -489,7 +494,7 @@ class CTVAMPolicy(PreTrainedPolicy):
             the count (`AsyncChunkQueue`: all of its K_ov); None: from `inference_delay` as above.
         """
         called = time.perf_counter()
-        self.eval()
+        self._to_eval()
         stacked = self._remember(batch)
         noise = self._starting_point(noise, stacked)
         join = join_for(
@@ -510,7 +515,7 @@ class CTVAMPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """One action (B, d_a) per call; a new chunk is sampled when the n_action_steps queue runs dry."""
-        self.eval()
+        self._to_eval()
         stacked = self._remember(batch)
         if not self._action_queue:
             chunk = self._sample(stacked, self._starting_point(noise, stacked))[:, : self.config.n_action_steps]

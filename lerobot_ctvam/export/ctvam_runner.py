@@ -64,7 +64,8 @@ class CTVAMRunner:
         if num_threads is not None:
             properties["INFERENCE_NUM_THREADS"] = num_threads
         self._encoder = core.compile_model(core.read_model(folder / "encoder.xml"), "CPU", properties)
-        self._velocity = core.compile_model(core.read_model(folder / "velocity.xml"), "CPU", properties)
+        # One request for every velocity step: the chunk's memory K/V is bound to it once per chunk, in place.
+        self._velocity = core.compile_model(core.read_model(folder / "velocity.xml"), "CPU", properties).create_infer_request()
 
     def reset(self) -> None:
         for history in self._history.values():
@@ -141,7 +142,9 @@ class CTVAMRunner:
         if noise.shape != shape:
             raise ValueError(f"noise has shape {noise.shape}; expected {shape}.")
         noise = self.noise_scale * noise
-        memory = list(self._encoder(self._encoder_inputs(observation, task)).values())
+        memory = list(self._encoder(self._encoder_inputs(observation, task), share_inputs=True).values())
+        for i, array in enumerate(memory, start=2):
+            self._velocity.set_input_tensor(i, openvino.Tensor(array, shared_memory=True))
         overlap = None
         if leftover is not None and join != "none" and len(leftover):
             leftover = np.asarray(leftover, dtype=np.float32)
@@ -159,7 +162,10 @@ class CTVAMRunner:
         constrain(0.0)
         for i in range(self.num_steps):
             tau = np.full((1,), i / self.num_steps, dtype=np.float32)
-            a = a + self._velocity([a, tau, *memory])[0] / self.num_steps
+            self._velocity.set_input_tensor(0, openvino.Tensor(a, shared_memory=True))
+            self._velocity.set_input_tensor(1, openvino.Tensor(tau, shared_memory=True))
+            self._velocity.infer()
+            a = a + self._velocity.get_output_tensor(0).data / self.num_steps
             constrain((i + 1) / self.num_steps)
         return self.unnormalise("action", a[0])
 

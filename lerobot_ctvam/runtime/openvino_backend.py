@@ -2,7 +2,10 @@
 
 The model's own split is kept: the encoder part (backbone, fusion, memory K/V) becomes one compiled
 OpenVINO model that runs once per chunk, one velocity step another that runs N_FE times; the Euler loop
-and the FCI/RTC overlap stay in Python (`CTVAM.sample` calls `encode` and `velocity` of this object).
+and the FCI/RTC overlap stay in Python (`CTVAM.sample` calls `encode` and `velocity` of this object). The
+chunk's memory K/V (5.7 MB for the paper preset) is bound to the velocity graph's inference request once per
+chunk, in place; each step then hands over only the noised actions and the flow time (copying the memory
+into the graph at every step took as long as the step's own arithmetic, docs/benchmarks.md).
 The graphs are converted from the torch model's current weights on first use, once per input shape, and
 kept as OpenVINO IR (XML + weights, no code) under $HF_LEROBOT_HOME/ctvam_openvino, keyed by a digest of
 the weights, the config and the code and library versions that make the graph: a later process with the
@@ -148,6 +151,8 @@ class OpenVINOCTVAM:
         self.cache_dir = cache_dir
         self._graph_dir: Path | None = None  # cache_dir / graph_key(...), computed at the first compilation
         self._compiled: dict[tuple, object] = {}
+        self._velocity_requests: dict[tuple, object] = {}
+        self._bound_memory: tuple[tuple, list[dict[str, KV]], list] | None = None  # (key, memory, its arrays)
         self.startup_s = 0.0  # conversion (or IR loading) and compilation time so far
         self.converted = 0  # graphs traced from the torch model (not loaded from the cache)
 
@@ -206,7 +211,8 @@ class OpenVINOCTVAM:
 
     @staticmethod
     def _run(compiled, inputs: tuple[Tensor, ...]) -> list[Tensor]:
-        outputs = compiled([t.contiguous().numpy() for t in inputs])
+        # Inputs read in place; outputs copied, since the memory outlives the next call's buffers.
+        outputs = compiled([t.contiguous().numpy() for t in inputs], share_inputs=True)
         return [torch.from_numpy(outputs[i]) for i in range(len(outputs))]
 
     def export(self, obs: Observation, out_dir: Path) -> None:
@@ -234,4 +240,22 @@ class OpenVINOCTVAM:
             tau = tau[:, None].expand(-1, noised_actions.shape[1])
         inputs = (noised_actions, tau, *flatten_memory(memory))
         key = ("velocity step", *(tuple(t.shape) for t in inputs))
-        return self._run(self._compile(key, lambda: _Velocity(self.model), inputs), inputs)[0]
+        request = self._velocity_request(key, inputs, memory)
+        step = [t.contiguous().numpy() for t in (noised_actions, tau)]  # alive until infer() returns
+        for i, array in enumerate(step):
+            request.set_input_tensor(i, _openvino().Tensor(array, shared_memory=True))
+        request.infer()
+        return torch.from_numpy(request.get_output_tensor(0).data.copy())
+
+    def _velocity_request(self, key: tuple, inputs: tuple[Tensor, ...], memory: list[dict[str, KV]]):
+        """The velocity graph's inference request for `key`, with `memory` bound to it in place (once per
+        chunk: the Euler steps of one chunk share its memory object)."""
+        if key not in self._velocity_requests:
+            self._velocity_requests[key] = self._compile(key, lambda: _Velocity(self.model), inputs).create_infer_request()
+        request = self._velocity_requests[key]
+        if self._bound_memory is None or self._bound_memory[0] != key or self._bound_memory[1] is not memory:
+            arrays = [t.contiguous().numpy() for t in inputs[2:]]  # kept with the binding: OpenVINO reads them in place
+            for i, array in enumerate(arrays, start=2):
+                request.set_input_tensor(i, _openvino().Tensor(array, shared_memory=True))
+            self._bound_memory = (key, memory, arrays)
+        return request
