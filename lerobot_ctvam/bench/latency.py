@@ -264,11 +264,10 @@ def cached_latency_row(name: str, image: int, repeats: int, spawn) -> dict:
 
 
 def bench_latency(repeats: int, img_dir: Path) -> str:
-    (peak32, by32), (peak16, by16) = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
-    no_bf16 = bf16_emulated(peak32, peak16)
+    peaks_before = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    no_bf16 = bf16_emulated(peaks_before[0][0], peaks_before[1][0])
     lines = [
-        f"Matmul peak measured in the same run (the faster of torch and OpenVINO): fp32 {peak32:.0f} GFLOP/s "
-        f"({by32}), bf16 {peak16:.1f} GFLOP/s ({by16}).",
+        "",  # the peak line, once it is measured again after the rows
         "Each row runs in a fresh process: start-up is building the policy plus its first chunk (OpenVINO's",
         "conversion and compilation included), peak RSS that process's. OpenVINO rows run twice, each in a",
         "fresh process: a cold start that converts the graphs and saves them, then one that compiles the saved",
@@ -279,7 +278,7 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         "| start-up s | peak RSS MiB | max abs vs eager |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    bars, medians = [], {}
+    bars, medians, rows = [], {}, []
     spawn = multiprocessing.get_context("spawn")
     for name, image in tqdm(LATENCY_ROWS, desc="latency"):
         backend = backend_of(name)
@@ -291,16 +290,27 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         if "error" in row:
             lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {row['error']} | | | | | | | |")
             continue
-        med, gflop = statistics.median(row["times"]), row["gflop"]
+        rows.append((name, image, backend, row, len(lines)))
+        lines.append("")  # filled in below, against the peak
+        medians[name] = statistics.median(row["times"])
+    # A machine shared with others can run far under its peak for a while (one run of this bench measured
+    # half the fp32 peak at its start, while its rows ran at full speed): the larger of two measurements.
+    peaks_after = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    (peak32, by32), (peak16, by16) = (max(before, after) for before, after in zip(peaks_before, peaks_after, strict=True))
+    lines[0] = (
+        f"Matmul peak measured in the same run (the faster of torch and OpenVINO, the larger of a measurement "
+        f"before the rows and one after): fp32 {peak32:.0f} GFLOP/s ({by32}), bf16 {peak16:.1f} GFLOP/s ({by16})."
+    )
+    for name, image, backend, row, at in rows:
+        med, gflop = medians[name], row["gflop"]
         peak = peak16 if "bf16" in name else peak32
         parity = f"{row['max_abs']:.1e}" if "max_abs" in row else ""
-        lines.append(
+        lines[at] = (
             f"| {name} | {backend} | 2 x {image} px | {row['params']:.1f}M | {row['horizon']} | {med * 1e3:.1f} "
             f"| {p95(row['times']) * 1e3:.1f} | {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% "
             f"| {row['startup']} | {row['rss']} | {parity} |"
         )
         bars.append((f"{name} ({image} px)", med * 1e3, p95(row["times"]) * 1e3))
-        medians[name] = med
     paper = {n: m for n, m in medians.items() if n.startswith("ctvam paper") and "recomputed" not in n}
     if paper and "act" in medians and "diffusion" in medians:
         fastest = min(paper, key=paper.get)
