@@ -64,6 +64,25 @@ def test_memory_and_velocity_match_eager(policies):
     assert backend.startup_s > 0
 
 
+def test_each_chunk_s_steps_read_that_chunk_s_memory(policies):
+    """The memory K/V is bound to the velocity graph once per chunk, in place: a velocity step after another
+    chunk's steps must read its own memory, not the one bound before."""
+    eager, _ = policies
+    model = eager.model.eval()
+    backend = OpenVINOCTVAM(model, "f32")
+    first = eager._observation(eager._remember(observation(eager.config)))
+    eager.reset()
+    second_batch = tiny_batch(eager.config, batch_size=1, seed=11)
+    second = eager._observation(eager._remember({k: v for k, v in second_batch.items() if k not in ("action", "action_is_pad")}))
+    actions, tau = torch.rand(1, H, D) * 2 - 1, torch.full((1,), 0.5)
+    with torch.no_grad():
+        memories = [backend.encode(obs) for obs in (first, second)]
+        expected = [model.velocity(actions, tau, memory) for memory in memories]
+        assert (expected[0] - expected[1]).abs().max() > 1e-3  # the two chunks' memories differ
+        for i in (0, 1, 0, 1):
+            assert (backend.velocity(actions, tau, memories[i]) - expected[i]).abs().max() <= 1e-4, i
+
+
 def test_every_join_runs_on_one_velocity_graph(policies):
     """A flow time per action (the trained join's clean prefix) needs no graph of its own: converting one at
     the first chunk that needs it takes seconds in the middle of a rollout, and LeRobot's engine starves."""
