@@ -293,8 +293,8 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         rows.append((name, image, backend, row, len(lines)))
         lines.append("")  # filled in below, against the peak
         medians[name] = statistics.median(row["times"])
-    # A machine shared with others can run far under its peak for a while (one run of this bench measured
-    # half the fp32 peak at its start, while its rows ran at full speed): the larger of two measurements.
+    # Another process on the cores for a while can halve one measurement (it did once, during the peak before
+    # the rows, which then ran at full speed): the larger of two, taken minutes apart.
     peaks_after = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     (peak32, by32), (peak16, by16) = (max(before, after) for before, after in zip(peaks_before, peaks_after, strict=True))
     lines[0] = (

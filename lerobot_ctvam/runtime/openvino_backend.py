@@ -5,7 +5,7 @@ OpenVINO model that runs once per chunk, one velocity step another that runs N_F
 and the FCI/RTC overlap stay in Python (`CTVAM.sample` calls `encode` and `velocity` of this object). The
 chunk's memory K/V (5.7 MB for the paper preset) is bound to the velocity graph's inference request once per
 chunk, in place; each step then hands over only the noised actions and the flow time (copying the memory
-into the graph at every step took as long as the step's own arithmetic, docs/benchmarks.md).
+into the graph at every step cost the paper preset's chunk 2-7%, docs/benchmarks.md).
 The graphs are converted from the torch model's current weights on first use, once per input shape, and
 kept as OpenVINO IR (XML + weights, no code) under $HF_LEROBOT_HOME/ctvam_openvino, keyed by a digest of
 the weights, the config and the code and library versions that make the graph: a later process with the
