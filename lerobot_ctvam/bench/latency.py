@@ -266,8 +266,22 @@ def cached_latency_row(name: str, image: int, repeats: int, spawn) -> dict:
 def bench_latency(repeats: int, img_dir: Path) -> str:
     peaks_before = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     no_bf16 = bf16_emulated(peaks_before[0][0], peaks_before[1][0])
+    measured = []  # (name, image, backend, the row's figures or why it was not run), in the table's order
+    spawn = multiprocessing.get_context("spawn")
+    for name, image in tqdm(LATENCY_ROWS, desc="latency"):
+        backend = backend_of(name)
+        if no_bf16 and name.endswith("bf16 autocast"):
+            measured.append((name, image, backend, no_bf16))
+            continue
+        row = (run_row if backend == "torch" else cached_latency_row)(name, image, repeats, spawn)
+        measured.append((name, image, backend, row.get("error", row)))
+    # Another process on the cores for a while can halve one measurement (it did once, during the peak before
+    # the rows, which then ran at full speed): the larger of two, taken minutes apart.
+    peaks_after = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    (peak32, by32), (peak16, by16) = (max(before, after) for before, after in zip(peaks_before, peaks_after, strict=True))
     lines = [
-        "",  # the peak line, once it is measured again after the rows
+        f"Matmul peak measured in the same run (the faster of torch and OpenVINO, the larger of a measurement "
+        f"before the rows and one after): fp32 {peak32:.0f} GFLOP/s ({by32}), bf16 {peak16:.1f} GFLOP/s ({by16}).",
         "Each row runs in a fresh process: start-up is building the policy plus its first chunk (OpenVINO's",
         "conversion and compilation included), peak RSS that process's. OpenVINO rows run twice, each in a",
         "fresh process: a cold start that converts the graphs and saves them, then one that compiles the saved",
@@ -278,39 +292,21 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         "| start-up s | peak RSS MiB | max abs vs eager |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    bars, medians, rows = [], {}, []
-    spawn = multiprocessing.get_context("spawn")
-    for name, image in tqdm(LATENCY_ROWS, desc="latency"):
-        backend = backend_of(name)
-        if no_bf16 and name.endswith("bf16 autocast"):
-            lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {no_bf16} | | | | | | | |")
+    bars, medians = [], {}
+    for name, image, backend, row in measured:
+        if isinstance(row, str):
+            lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {row} | | | | | | | |")
             continue
-        measure = run_row if backend == "torch" else cached_latency_row
-        row = measure(name, image, repeats, spawn)
-        if "error" in row:
-            lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {row['error']} | | | | | | | |")
-            continue
-        rows.append((name, image, backend, row, len(lines)))
-        lines.append("")  # filled in below, against the peak
-        medians[name] = statistics.median(row["times"])
-    # Another process on the cores for a while can halve one measurement (it did once, during the peak before
-    # the rows, which then ran at full speed): the larger of two, taken minutes apart.
-    peaks_after = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
-    (peak32, by32), (peak16, by16) = (max(before, after) for before, after in zip(peaks_before, peaks_after, strict=True))
-    lines[0] = (
-        f"Matmul peak measured in the same run (the faster of torch and OpenVINO, the larger of a measurement "
-        f"before the rows and one after): fp32 {peak32:.0f} GFLOP/s ({by32}), bf16 {peak16:.1f} GFLOP/s ({by16})."
-    )
-    for name, image, backend, row, at in rows:
-        med, gflop = medians[name], row["gflop"]
+        med, gflop = statistics.median(row["times"]), row["gflop"]
         peak = peak16 if "bf16" in name else peak32
         parity = f"{row['max_abs']:.1e}" if "max_abs" in row else ""
-        lines[at] = (
+        lines.append(
             f"| {name} | {backend} | 2 x {image} px | {row['params']:.1f}M | {row['horizon']} | {med * 1e3:.1f} "
             f"| {p95(row['times']) * 1e3:.1f} | {gflop:.2f} | {gflop / med:.0f} | {100 * gflop / med / peak:.0f}% "
             f"| {row['startup']} | {row['rss']} | {parity} |"
         )
         bars.append((f"{name} ({image} px)", med * 1e3, p95(row["times"]) * 1e3))
+        medians[name] = med
     paper = {n: m for n, m in medians.items() if n.startswith("ctvam paper") and "recomputed" not in n}
     if paper and "act" in medians and "diffusion" in medians:
         fastest = min(paper, key=paper.get)
