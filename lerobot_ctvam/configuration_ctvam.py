@@ -26,7 +26,7 @@ LIBERO_WRIST_KEY = "observation.images.image2"
 # Last components of camera keys that name a wrist (hand-eye) camera, for auto-detection.
 WRIST_KEY_HINTS = ("wrist", "gripper", "hand", "image2", "eye_in_hand")
 
-InferenceBackend = Literal["auto", "torch", "openvino", "openvino_bf16"]
+InferenceBackend = Literal["auto", "torch", "openvino", "openvino_bf16", "openvino_int8"]
 INFERENCE_BACKENDS = get_args(InferenceBackend)
 
 PRESETS: dict[str, dict] = {
@@ -170,8 +170,10 @@ class CTVAMConfig(PreTrainedConfig):
             this CPU and install can run, the one measured fastest on this checkpoint when it loads, said in
             the log; torch in training and on an accelerator; runtime/backend_choice.py), "torch" (this module),
             "openvino" (OpenVINO's CPU plugin, fp32; converted from the weights when the checkpoint loads, and
-            for any new input shape) or "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as
-            AMX); measured in docs/benchmarks.md. Training always runs in torch.
+            for any new input shape), "openvino_bf16" (the same in bf16, for CPUs with bf16 units such as
+            AMX) or "openvino_int8" (int8 weights by NNCF, for CPUs with VNNI or AMX; `auto` takes it only for
+            a checkpoint whose success `ctvam-bench int8-check` checked); measured in docs/benchmarks.md.
+            Training always runs in torch.
         inpainting: how `predict_action_chunk(prev_chunk_left_over=...)` joins the executing chunk's
             leftover actions to the new chunk (LeRobot's RTC engine, the policy server, ctvam-eval-async):
             "trained" (the executed prefix given clean to a model trained with rtc_training_max_delay > 0,

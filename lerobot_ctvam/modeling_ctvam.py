@@ -24,7 +24,7 @@ from lerobot_ctvam.fingerprint import OBS_FINGERPRINT, check_fingerprint, digest
 from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.sampling.inpainting import Inpainting, Join, join_for
 from lerobot_ctvam.nn.model import CTVAM, Observation, plan_target
-from lerobot_ctvam.runtime import backend_choice
+from lerobot_ctvam.runtime import backend_choice, int8_success
 from lerobot_ctvam.runtime.openvino_backend import PRECISIONS, OpenVINOCTVAM, cpu_capabilities, graph_cache_root
 from lerobot_ctvam.processor_ctvam import OBS_TASK_ID, check_saved_processors
 
@@ -100,6 +100,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         # inference_backend="openvino*": one per precision, built at load or first chunk
         self._openvino: dict[str, OpenVINOCTVAM] = {}
         self._chosen_backend: str | None = None  # inference_backend="auto": measured when a checkpoint loads
+        self._checkpoint_source: tuple[str, str | None] | None = None  # (path or repo, revision) it was loaded from
         self.reset()
 
     @classmethod
@@ -116,6 +117,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         finally:
             _ALLOW_MISSING_FINGERPRINT.reset(allow)
             _LOADING_CHECKPOINT.reset(token)
+        policy._checkpoint_source = (str(pretrained_name_or_path), kwargs.get("revision"))
         if policy.config.inference_backend != "torch":  # convert now, not in a robot's control loop
             policy.prepare_backend()
         return policy
@@ -377,8 +379,11 @@ class CTVAMPolicy(PreTrainedPolicy):
     def _choose_backend(self) -> str:
         """`inference_backend='auto'`: measure every backend this CPU can run on this checkpoint, keep the
         fastest (runtime/backend_choice.py) and say so in the log."""
-        device = str(self.config.device or "cpu")
-        backends, left_out = backend_choice.candidates(cpu_capabilities(), device, self.config.inference_autocast_bf16)
+        device, capabilities, flags = str(self.config.device or "cpu"), cpu_capabilities(), backend_choice.cpu_flags()
+        int8_check = None  # read (from the Hub, for a Hub checkpoint) only where int8 could run fast
+        if capabilities is not None and backend_choice.INT8_UNITS & flags:
+            int8_check = int8_success.verdict(self._checkpoint_source and int8_success.read(*self._checkpoint_source), self.model)
+        backends, left_out = backend_choice.candidates(capabilities, device, self.config.inference_autocast_bf16, flags, int8_check)
         if backends == ["torch"]:
             logger.info("CT-VAM inference backend (auto): torch (%s).", "; ".join(left_out))
             return "torch"
@@ -392,6 +397,8 @@ class CTVAMPolicy(PreTrainedPolicy):
         backend, why = backend_choice.choose(measured)
         # The chosen backend's graphs stay compiled; the others' go.
         self._openvino = {} if backend == "torch" else {PRECISIONS[backend]: self._openvino[PRECISIONS[backend]]}
+        if "openvino_int8" in backends:
+            why += f"; {int8_check[1]}"
         logger.info("CT-VAM inference backend (auto): %s%s", why, "".join(f"; not measured: {r}" for r in left_out))
         return backend
 

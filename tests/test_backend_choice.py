@@ -11,7 +11,7 @@ from conftest import tiny_batch, tiny_config
 from lerobot_ctvam.configuration_ctvam import CTVAMConfig
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.runtime import backend_choice
-from lerobot_ctvam.runtime.backend_choice import BF16_TOLERANCE, Measured, candidates, choose
+from lerobot_ctvam.runtime.backend_choice import BF16_TOLERANCE, INT8_TOLERANCE, Measured, candidates, choose
 from lerobot_ctvam.runtime.openvino_backend import cpu_capabilities
 from lerobot_ctvam.sampling.flow import uniform_noise
 
@@ -36,9 +36,27 @@ def test_auto_is_the_default():
     ],
 )
 def test_candidates_follow_the_cpu_capabilities(capabilities, device, autocast, measured, reason):
-    backends, left_out = candidates(capabilities, device, autocast)
-    assert backends == measured
+    backends, left_out = candidates(capabilities, device, autocast, VNNI, PASSED)
+    assert backends == [*measured, *(["openvino_int8"] if len(measured) > 1 else [])]
     assert (reason is None and not left_out) or any(reason in line for line in left_out)
+
+
+VNNI, AVX2_FLAGS = frozenset({"avx512f", "avx512_vnni"}), frozenset({"avx2", "fma"})
+PASSED = (True, "int8 passed its success check: push 62.0% (31/50) inside fp32's ...")
+
+
+@pytest.mark.parametrize(
+    ("flags", "check", "reason"),
+    [
+        (AVX2_FLAGS, PASSED, "openvino_int8: no int8 units (VNNI or AMX)"),
+        (frozenset({"amx_int8"}), None, "openvino_int8: no int8 success check"),
+        (frozenset({"avx_vnni"}), (False, "int8 failed its success check: push 20.0% ..."), "openvino_int8: int8 failed its success check"),
+    ],
+)
+def test_int8_is_a_candidate_only_with_int8_units_and_a_passing_success_check(flags, check, reason):
+    backends, left_out = candidates(AVX512_BF16, "cpu", False, flags, check)
+    assert backends == ["torch", "openvino", "openvino_bf16"]
+    assert any(line.startswith(reason) for line in left_out)
 
 
 def test_the_fastest_within_its_parity_bound_is_chosen_and_the_reason_names_every_figure():
@@ -55,6 +73,14 @@ def test_the_fastest_within_its_parity_bound_is_chosen_and_the_reason_names_ever
     close = [*measured[:2], Measured("openvino_bf16", 19.0, 3e-3)]
     backend, why = choose(close)
     assert backend == "openvino" and "openvino_bf16 19.0 ms (max |diff| 3.0e-03) under 1.1x the fastest fp32" in why
+
+
+def test_int8_is_chosen_where_fastest_within_its_bound():
+    measured = [Measured("torch", 30.0, 0.0), Measured("openvino", 20.0, 2e-7), Measured("openvino_bf16", 12.0, 3e-3)]
+    assert choose([*measured, Measured("openvino_int8", 10.0, 1e-2)])[0] == "openvino_int8"
+    assert choose([*measured, Measured("openvino_int8", 13.0, 1e-2)])[0] == "openvino_bf16"
+    backend, why = choose([*measured[:2], Measured("openvino_int8", 10.0, 2 * INT8_TOLERANCE)])
+    assert backend == "openvino" and "beyond the int8 bound" in why
 
 
 def test_a_policy_in_training_samples_in_torch_without_measuring(monkeypatch):

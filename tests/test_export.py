@@ -74,6 +74,14 @@ def test_the_runner_gives_the_policys_chunks_with_every_join_without_torch(expor
     assert max(report["gaps"].values()) <= 1e-5, report["gaps"]
 
 
+def test_a_checkpoint_whose_backend_moves_the_actions_exports_fp32_s_chunks(tmp_path):
+    """The runner's check compares against eager fp32 whatever backend the checkpoint names (`auto` may take
+    bf16 or int8 at load): exporting refuses gaps over the runner's tolerance."""
+    pytest.importorskip("nncf")
+    checkpoint = write_fetch_checkpoint(tmp_path / "checkpoint", task="push", inference_backend="openvino_int8")
+    export_main([f"--policy.path={checkpoint}", f"--output={tmp_path / 'export'}"])
+
+
 def test_the_runner_names_a_frame_of_the_wrong_size(exported):
     sys.path.insert(0, str(exported))
     try:

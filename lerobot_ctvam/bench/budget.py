@@ -259,21 +259,28 @@ def training_dataset(entry: Entry, budget: Budget, out: Path, bin_dir: Path) -> 
     return copy
 
 
-def _evaluate(weights: Path, extra_args: list[str], budget: Budget, first_seed: int, eval_dir: Path, bin_dir: Path) -> dict[str, float]:
-    """lerobot-eval of one checkpoint on one seed set (reused when its eval_info.json is there): success % per task."""
+def lerobot_eval(weights: Path, extra_args: list[str], tasks: str, n_episodes: int, first_seed: int, eval_dir: Path, bin_dir: Path) -> dict[str, dict]:
+    """lerobot-eval of one checkpoint on the Fetch tasks from one seed (reused when its eval_info.json is
+    there): its figures per task (pc_success, n_success, n_episodes, ...)."""
     eval_info = eval_dir / "eval_info.json"
     if not eval_info.exists():
         shutil.rmtree(eval_dir, ignore_errors=True)
         run_logged(
             [
                 str(bin_dir / "lerobot-eval"), f"--policy.path={weights}",
-                *extra_args, "--env.type=fetch", f"--env.task={budget.tasks}", f"--eval.n_episodes={budget.n_episodes}",
+                *extra_args, "--env.type=fetch", f"--env.task={tasks}", f"--eval.n_episodes={n_episodes}",
                 "--eval.batch_size=1", f"--seed={first_seed}", f"--output_dir={eval_dir}",
             ],
             eval_dir.with_suffix(".log"),
         )
     groups = json.loads(eval_info.read_text())["per_group"]
-    return {task: groups[task]["pc_success"] for task in budget.tasks.split(",")}
+    return {task: groups[task] for task in tasks.split(",")}
+
+
+def _evaluate(weights: Path, extra_args: list[str], budget: Budget, first_seed: int, eval_dir: Path, bin_dir: Path) -> dict[str, float]:
+    """Success % per task of one checkpoint on one seed set."""
+    groups = lerobot_eval(weights, extra_args, budget.tasks, budget.n_episodes, first_seed, eval_dir, bin_dir)
+    return {task: group["pc_success"] for task, group in groups.items()}
 
 
 def train_and_eval(name: str, entry: Entry, budget: Budget, steps: int, out: Path, bin_dir: Path, progress=None) -> dict:

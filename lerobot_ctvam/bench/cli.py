@@ -8,6 +8,7 @@
     ctvam-bench curve --train_dir=DIR --train_log=LOG  # success of every checkpoint against training minutes
     ctvam-bench delays --policy.path=DIR    # success against the inference delay, per join and runtime
     ctvam-bench perception --policy.path=DIR --dataset.root=DIR  # the perception head's error per target dimension
+    ctvam-bench int8-check --policy.path=DIR  # Fetch success with int8 OpenVINO graphs against fp32 (auto reads it)
 
 Latency and throughput give every policy the same LIBERO-shaped inputs (two RGB cameras, 8-D state,
 7-D action); success, ablations and recipes train on a recorded Fetch dataset, one draw per training
@@ -27,6 +28,7 @@ from tqdm import tqdm
 
 from lerobot_ctvam.bench import budget as bench_budget
 from lerobot_ctvam.bench import delays
+from lerobot_ctvam.bench.int8_check import add_int8_check_args, bench_int8_check
 from lerobot_ctvam.bench import learning_curve, perception
 from lerobot_ctvam.bench.latency import bench_latency, bench_train_throughput
 from lerobot_ctvam.bench.plots import plot_success, plot_success_against_minutes
@@ -116,7 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     perc.add_argument("--unit_scale", type=float, default=100.0, help="dataset units to --unit (ctvam-record stores metres)")
     perc.add_argument("--output_dir", default="outputs/bench", help="the table goes to OUTPUT_DIR/perception/table.md")
     delays.add_delays_args(sub)
-    for p in (lat, thr, sub.choices["success"], sub.choices["ablations"], sub.choices["recipes"], sub.choices["delays"], perc):
+    add_int8_check_args(sub)
+    for p in (lat, thr, *(sub.choices[n] for n in ("success", "ablations", "recipes", "delays", "int8-check")), perc):
         add_docs_arg(p)
     return parser
 
@@ -136,6 +139,8 @@ def main() -> None:
         table = bench_train_throughput(args.batch_size, args.repeats)
     elif args.bench == "delays":
         table = delays.bench_delays(args)
+    elif args.bench == "int8-check":
+        table = bench_int8_check(args, out)
     elif args.bench == "perception":
         errors = perception.perception_errors(args.policy_path, args.dataset_repo_id, args.dataset_root, args.batch_size)
         table = perception.table(errors, args.unit_scale, args.unit)

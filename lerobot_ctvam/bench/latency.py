@@ -195,6 +195,7 @@ LATENCY_ROWS = [
     ("ctvam paper", 224),
     ("ctvam paper openvino", 224),
     ("ctvam paper openvino_bf16", 224),
+    ("ctvam paper openvino_int8", 224),
     ("ctvam paper bf16 autocast", 224),
     ("ctvam paper, K/V recomputed every step", 224),
     ("ctvam small", 96),
@@ -206,7 +207,7 @@ LATENCY_ROWS = [
 
 
 def backend_of(name: str) -> str:
-    return next((b for b in ("openvino_bf16", "openvino") if name.endswith(b)), "torch")
+    return next((b for b in ("openvino_bf16", "openvino_int8", "openvino") if name.endswith(b)), "torch")
 
 
 def latency_row(name: str, image: int, repeats: int) -> dict:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.utils import prepare_observation_for_inference
@@ -53,8 +54,11 @@ def affine_map(step: NormalizerProcessorStep | UnnormalizerProcessorStep, key: s
 
 def export_policy(policy_path: Path, output: Path) -> Path:
     """Write the export folder of the checkpoint at `policy_path` into `output`."""
-    policy = CTVAMPolicy.from_pretrained(policy_path).eval()
-    config = policy.config
+    config = PreTrainedConfig.from_pretrained(policy_path)
+    # The reference chunks in eager fp32, which the runner's fp32 graphs match to 1e-5, whatever backend the
+    # checkpoint names (`auto` may take bf16 or int8 on this CPU).
+    config.inference_backend = "torch"
+    policy = CTVAMPolicy.from_pretrained(policy_path, config=config).eval()
     pre, post = make_pre_post_processors(config, pretrained_path=str(policy_path))
     (normalizer,) = (s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
     (unnormalizer,) = (s for s in post.steps if isinstance(s, UnnormalizerProcessorStep))

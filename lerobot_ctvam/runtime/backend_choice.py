@@ -1,15 +1,14 @@
 """`--policy.inference_backend=auto`: the CPU backend measured fastest for this checkpoint on this CPU.
 
 The candidates are what this CPU and this install can run: eager torch (fp32) always; OpenVINO fp32 where
-OpenVINO is installed; OpenVINO bf16 where OpenVINO reports bf16 units (AVX512-BF16 or AMX) and its chunk
-stays within `BF16_TOLERANCE` of the fp32 chunk on the same noise (and it is chosen only where it is
-clearly faster than fp32: `BF16_MIN_SPEEDUP`). Each samples the same chunks (batch 1)
+OpenVINO is installed; OpenVINO bf16 where OpenVINO reports bf16 units (AVX512-BF16 or AMX); OpenVINO int8
+where the CPU has int8 units (VNNI or AMX) and the checkpoint carries a passing int8 success check for its
+weights (runtime/int8_success.py: int8's actions differ from fp32's by more than a parity bound can vouch
+for, so the task decides, and a policy cannot run the task at load). Each samples the same chunks (batch 1)
 after a warm-up that converts its graphs (kept in OpenVINO's graph cache, so a later load of the same
-weights skips the conversion); the fastest median wins. The choice, every candidate's figure and why a
-candidate was left out go to the log.
-
-int8 is not a candidate: its actions differ from fp32 by more than a parity bound can vouch for, so it
-would need a success check on the task itself, which a policy cannot run at load.
+weights skips the conversion); the fastest median wins, bf16 and int8 only within their parity bound of the
+fp32 chunk on the same noise and where clearly faster than fp32 (`LOW_PRECISION_MIN_SPEEDUP`). The choice,
+every candidate's figure and why a candidate was left out go to the log.
 """
 
 import logging
@@ -17,6 +16,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from torch import Tensor
 
@@ -25,10 +25,16 @@ logger = logging.getLogger(__name__)
 # Largest |bf16 chunk - fp32 chunk| (normalised actions, same noise) for bf16 to be chosen: about what
 # bf16's 8-bit mantissa leaves after a chunk's Euler steps (tests/test_openvino.py bounds the same).
 BF16_TOLERANCE = 5e-2
-# bf16 changes the actions, so it must beat the fastest fp32 backend by this factor: where they are close
-# (the small preset: 36 against 39 ms on a Zen 5 EPYC) timing noise would pick fp32 in one process and bf16
-# in the next.
-BF16_MIN_SPEEDUP = 1.1
+# The same for int8 weights: the paper preset's chunk moved by 1.2e-2 (docs/benchmarks.md a). The bound
+# only catches a broken graph; whether the actions still solve the task is the success check's to say.
+INT8_TOLERANCE = 5e-2
+TOLERANCES = {"openvino_bf16": ("bf16", BF16_TOLERANCE), "openvino_int8": ("int8", INT8_TOLERANCE)}
+# bf16 and int8 change the actions, so they must beat the fastest fp32 backend by this factor: where they
+# are close (the small preset: 36 against 39 ms on a Zen 5 EPYC) timing noise would pick fp32 in one process
+# and bf16 in the next.
+LOW_PRECISION_MIN_SPEEDUP = 1.1
+# /proc/cpuinfo's names of the instructions OpenVINO computes int8 matmuls with.
+INT8_UNITS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 
 
 @dataclass(frozen=True)
@@ -38,11 +44,25 @@ class Measured:
     max_abs_diff: float  # against eager torch fp32 on the same noise (0 for torch itself)
 
 
-def candidates(capabilities: list[str] | None, device: str, autocast_bf16: bool) -> tuple[list[str], list[str]]:
+def cpu_flags() -> frozenset[str]:
+    """The CPU's instruction set flags as Linux names them in /proc/cpuinfo (empty elsewhere)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    line = next((line for line in text.splitlines() if line.startswith("flags")), "")
+    return frozenset(line.partition(":")[2].split())
+
+
+def candidates(
+    capabilities: list[str] | None, device: str, autocast_bf16: bool, flags: frozenset[str] = frozenset(),
+    int8_check: tuple[bool, str] | None = None,
+) -> tuple[list[str], list[str]]:
     """The backends worth measuring and, for each left out, why.
 
     capabilities: OpenVINO's CPU ``OPTIMIZATION_CAPABILITIES`` (e.g. ["FP32", "BF16", "INT8"]), None where
-    OpenVINO is not installed."""
+    OpenVINO is not installed. flags: the CPU's (`cpu_flags`). int8_check: (passed, why) of the checkpoint's
+    int8 success check (`int8_success.verdict`), read only where the CPU has int8 units."""
     if device != "cpu":
         return ["torch"], [f"OpenVINO runs on the CPU, the policy on {device}"]
     if autocast_bf16:
@@ -54,20 +74,28 @@ def candidates(capabilities: list[str] | None, device: str, autocast_bf16: bool)
         chosen.append("openvino_bf16")
     else:
         left_out.append(f"openvino_bf16: no bf16 units (OpenVINO's CPU capabilities: {', '.join(capabilities)})")
+    if not INT8_UNITS & flags:
+        left_out.append("openvino_int8: no int8 units (VNNI or AMX)")
+    elif int8_check is None or not int8_check[0]:
+        left_out.append(f"openvino_int8: {int8_check[1] if int8_check else 'no int8 success check'}")
+    else:
+        chosen.append("openvino_int8")
     return chosen, left_out
 
 
 def choose(measured: list[Measured]) -> tuple[str, str]:
-    """The fastest fp32 backend, or bf16 where its chunk stays within its parity bound and it is at least
-    BF16_MIN_SPEEDUP x faster; and the line that says why."""
-    fp32 = min((m for m in measured if m.backend != "openvino_bf16"), key=lambda m: m.median_ms)
-    bf16 = next((m for m in measured if m.backend == "openvino_bf16"), None)
+    """The fastest of: the fastest fp32 backend, and bf16 or int8 where its chunk stays within its parity
+    bound and it is at least LOW_PRECISION_MIN_SPEEDUP x faster than that; and the line that says why."""
+    fp32 = min((m for m in measured if m.backend not in TOLERANCES), key=lambda m: m.median_ms)
     notes = {}
-    if bf16 is not None and bf16.max_abs_diff > BF16_TOLERANCE:
-        notes[bf16] = f" beyond the bf16 bound {BF16_TOLERANCE:g}"
-    elif bf16 is not None and bf16.median_ms * BF16_MIN_SPEEDUP > fp32.median_ms:
-        notes[bf16] = f" under {BF16_MIN_SPEEDUP:g}x the fastest fp32"
-    best = fp32 if bf16 is None or bf16 in notes else bf16
+    for m in measured:
+        if m.backend in TOLERANCES:
+            label, bound = TOLERANCES[m.backend]
+            if m.max_abs_diff > bound:
+                notes[m] = f" beyond the {label} bound {bound:g}"
+            elif m.median_ms * LOW_PRECISION_MIN_SPEEDUP > fp32.median_ms:
+                notes[m] = f" under {LOW_PRECISION_MIN_SPEEDUP:g}x the fastest fp32"
+    best = min([fp32, *(m for m in measured if m.backend in TOLERANCES and m not in notes)], key=lambda m: m.median_ms)
     figures = ", ".join(
         f"{m.backend} {m.median_ms:.1f} ms" + (f" (max |diff| {m.max_abs_diff:.1e})" if m.backend != "torch" else "")
         + notes.get(m, "")

@@ -1,4 +1,5 @@
-"""OpenVINO inference (`--policy.inference_backend=openvino` or `openvino_bf16`, or chosen by `auto`), CPU only.
+"""OpenVINO inference (`--policy.inference_backend=openvino`, `openvino_bf16` or `openvino_int8`, or chosen by
+`auto`), CPU only.
 
 The model's own split is kept: the encoder part (backbone, fusion, memory K/V) becomes one compiled
 OpenVINO model that runs once per chunk, one velocity step another that runs N_FE times; the Euler loop
@@ -13,6 +14,7 @@ same checkpoint compiles the saved IR instead of tracing the torch model again (
 the start-up).
 """
 
+import contextlib
 import functools
 import hashlib
 import importlib
@@ -34,7 +36,7 @@ from lerobot_ctvam.nn.tars import KV, MEMORY_STREAMS
 
 logger = logging.getLogger(__name__)
 
-PRECISIONS = {"openvino": "f32", "openvino_bf16": "bf16"}
+PRECISIONS = {"openvino": "f32", "openvino_bf16": "bf16", "openvino_int8": "int8"}
 
 
 def flatten_memory(memory: list[dict[str, KV]]) -> tuple[Tensor, ...]:
@@ -89,6 +91,22 @@ def _openvino():
     return openvino
 
 
+def compress_to_int8(graph):
+    """NNCF's data-free int8 weight compression (asymmetric, per output channel) of an fp32 graph."""
+    try:
+        # nncf imports torch's C++ extension helper, which warns that this machine has no CUDA
+        logging.getLogger("torch.utils.cpp_extension").setLevel(logging.ERROR)
+        import nncf
+    except ImportError as error:
+        raise ImportError(
+            "inference_backend='openvino_int8' needs NNCF to compress the graphs once: pip install "
+            "'lerobot_policy_ctvam[openvino]' (or pip install nncf)."
+        ) from error
+    nncf.set_log_level(logging.ERROR)  # its per-layer bit-width table
+    with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):  # its progress bar: seconds, once
+        return nncf.compress_weights(graph, mode=nncf.CompressWeightsMode.INT8_ASYM)
+
+
 @functools.cache
 def openvino_core():
     """The process's one OpenVINO Core, kept to its end. Each Core's CPU plugin puts its own alternate signal
@@ -125,10 +143,17 @@ def graph_key(model: CTVAM) -> str:
         digest.update(part.encode())
     for name in GRAPH_MODULES:
         digest.update(Path(importlib.import_module(f"lerobot_ctvam.{name}").__file__).read_bytes())
+    digest.update(weights_digest(model).encode())
+    return digest.hexdigest()[:32]
+
+
+def weights_digest(model: nn.Module) -> str:
+    """A digest of a model's weights alone (names, dtypes, shapes, values)."""
+    digest = hashlib.sha256()
     for name, tensor in model.state_dict().items():
         digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}".encode())
         digest.update(tensor.detach().cpu().reshape(-1).contiguous().view(torch.uint8).numpy())
-    return digest.hexdigest()[:32]
+    return digest.hexdigest()
 
 
 class OpenVINOCTVAM:
@@ -137,6 +162,7 @@ class OpenVINOCTVAM:
     cache_dir: where the converted graphs of these weights are saved and looked up (None: not kept)."""
 
     def __init__(self, model: CTVAM, precision: str, cache_dir: Path | None = None):
+        """precision: "f32", "bf16" or "int8" (int8 weights, activations quantized at run time)."""
         _openvino()  # the install hint where OpenVINO is missing
         capabilities = cpu_capabilities()
         if precision == "bf16" and "BF16" not in capabilities:
@@ -146,7 +172,8 @@ class OpenVINOCTVAM:
             )
         self.model = model.eval()
         # One OpenVINO thread per torch intra-op thread, so OMP_NUM_THREADS=1 deployments stay on one core.
-        self.properties = {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": torch.get_num_threads()}
+        hint = "f32" if precision == "int8" else precision  # int8 is in the graph's weights, not a hint
+        self.properties = {"INFERENCE_PRECISION_HINT": hint, "INFERENCE_NUM_THREADS": torch.get_num_threads()}
         self.precision = precision
         self.cache_dir = cache_dir
         self._graph_dir: Path | None = None  # cache_dir / graph_key(...), computed at the first compilation
@@ -156,14 +183,14 @@ class OpenVINOCTVAM:
         self.startup_s = 0.0  # conversion (or IR loading) and compilation time so far
         self.converted = 0  # graphs traced from the torch model (not loaded from the cache)
 
-    def _saved_graph(self, key: tuple) -> Path | None:
+    def _saved_graph(self, key: tuple, int8: bool) -> Path | None:
         """The IR file of `key` for these weights (it may not exist yet); None without a cache."""
         if self.cache_dir is None:
             return None
         if self._graph_dir is None:
             self._graph_dir = self.cache_dir / graph_key(self.model)
         shapes = hashlib.sha256(repr(key[1:]).encode()).hexdigest()[:16]  # the input shapes, in a short name
-        return self._graph_dir / f"{key[0].replace(' ', '_')}-{shapes}.xml"
+        return self._graph_dir / f"{key[0].replace(' ', '_')}-{shapes}{'-int8' if int8 else ''}.xml"
 
     def _convert(self, make_module: Callable[[], nn.Module], inputs: tuple):
         module = make_module()
@@ -192,18 +219,27 @@ class OpenVINOCTVAM:
                 "CT-VAM: cannot keep the OpenVINO graph in %s (%s); it is converted again next time.", path.parent, error
             )
 
+    def _graph(self, key: tuple, make_module: Callable[[], nn.Module], inputs: tuple, int8: bool):
+        """(graph, where it came from) for `key`: the saved IR if these weights were converted before, else
+        traced from the torch model (the wrapper module is only built then), or the fp32 graph compressed to
+        int8, and saved."""
+        saved = self._saved_graph(key, int8)
+        if saved is not None and saved.is_file():
+            return openvino_core().read_model(saved), f"loaded from {saved.parent}"
+        if int8:
+            graph, source = self._graph(key, make_module, inputs, int8=False)
+            graph, source = compress_to_int8(graph), f"{source}, its weights compressed to int8"
+        else:
+            graph, source = self._convert(make_module, inputs), "converted to OpenVINO"
+        if saved is not None:
+            self._save(graph, saved)
+        return graph, source
+
     def _compile(self, key: tuple, make_module: Callable[[], nn.Module], inputs: tuple):
-        """The compiled graph for `key`: from the saved IR if these weights were converted before, else
-        traced from the torch model (the wrapper module is only built then) and saved."""
+        """The compiled graph for `key` at this backend's precision."""
         if key not in self._compiled:
             start = time.perf_counter()
-            saved = self._saved_graph(key)
-            if saved is not None and saved.is_file():
-                graph, source = openvino_core().read_model(saved), f"loaded from {saved.parent}"
-            else:
-                graph, source = self._convert(make_module, inputs), "converted to OpenVINO"
-                if saved is not None:
-                    self._save(graph, saved)
+            graph, source = self._graph(key, make_module, inputs, self.precision == "int8")
             self._compiled[key] = openvino_core().compile_model(graph, "CPU", self.properties)
             self.startup_s += time.perf_counter() - start
             logger.info("CT-VAM: %s %s in %.1f s", key[0], source, time.perf_counter() - start)
