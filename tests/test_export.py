@@ -11,6 +11,8 @@ pytest.importorskip("openvino", reason="the [openvino] extra: pip install 'lerob
 
 from conftest import write_fetch_checkpoint
 from lerobot_ctvam.cli.export import main as export_main
+from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
+from lerobot_ctvam.runtime import int8_success
 
 pytestmark = pytest.mark.slow  # two OpenVINO conversions and a subprocess, about 15 s
 
@@ -80,6 +82,20 @@ def test_a_checkpoint_whose_backend_moves_the_actions_exports_fp32_s_chunks(tmp_
     pytest.importorskip("nncf")
     checkpoint = write_fetch_checkpoint(tmp_path / "checkpoint", task="push", inference_backend="openvino_int8")
     export_main([f"--policy.path={checkpoint}", f"--output={tmp_path / 'export'}"])
+
+
+def test_an_int8_export_needs_a_passing_success_check_and_runs_the_int8_policy_s_chunks(tmp_path):
+    pytest.importorskip("nncf")
+    checkpoint = write_fetch_checkpoint(tmp_path / "checkpoint", task="push")
+    args = [f"--policy.path={checkpoint}", f"--output={tmp_path / 'export'}", "--weights=int8"]
+    with pytest.raises(SystemExit, match="no int8 success check with this checkpoint.*ctvam-bench int8-check"):
+        export_main(args)
+    model = CTVAMPolicy.from_pretrained(checkpoint).model
+    check = int8_success.record(model, {"push": {"fp32": [1, 2], "int8": [1, 2]}})
+    (checkpoint / int8_success.CHECK_FILE).write_text(json.dumps(check))
+    export_main(args)  # exits where the runner's chunks are off the int8 policy's by more than the tolerance
+    assert json.loads((tmp_path / "export" / "ctvam_export.json").read_text())["weights"] == "int8"
+    assert 'element_type="u8"' in (tmp_path / "export" / "encoder.xml").read_text()  # int8 weights, not fp32
 
 
 def test_the_runner_names_a_frame_of_the_wrong_size(exported):

@@ -2,7 +2,7 @@
 
 The folder holds:
 
-* ``encoder.xml``/``.bin``: the observation (cameras ImageNet-normalised, the normalised state, the task id;
+* ``encoder.xml``/``.bin`` (fp32 weights, or int8 with ``--weights=int8``): the observation (cameras ImageNet-normalised, the normalised state, the task id;
   n_obs_steps frames each, batch 1) to the decoder's memory K/V, once per chunk;
 * ``velocity.xml``/``.bin``: one Euler step's velocity from the noised chunk, the flow time and the memory;
 * ``ctvam_export.json``: keys, sizes, the task vocabulary, the Euler steps, the default join, and each
@@ -27,6 +27,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
 from lerobot_ctvam.nn.model import Observation
+from lerobot_ctvam.runtime import int8_success
 from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM
 
 RUNNER = Path(__file__).with_name("ctvam_runner.py")  # copied as is: it imports numpy and OpenVINO only
@@ -52,13 +53,18 @@ def affine_map(step: NormalizerProcessorStep | UnnormalizerProcessorStep, key: s
     raise ValueError(f"ctvam-export: the normalisation mode {mode} of '{key}' is not supported.")
 
 
-def export_policy(policy_path: Path, output: Path) -> Path:
-    """Write the export folder of the checkpoint at `policy_path` into `output`."""
+def export_policy(policy_path: Path, output: Path, int8: bool = False) -> Path:
+    """Write the export folder of the checkpoint at `policy_path` into `output`; int8: graphs with int8
+    weights, for a checkpoint whose int8 success check passed (`ctvam-bench int8-check`)."""
     config = PreTrainedConfig.from_pretrained(policy_path)
-    # The reference chunks in eager fp32, which the runner's fp32 graphs match to 1e-5, whatever backend the
-    # checkpoint names (`auto` may take bf16 or int8 on this CPU).
-    config.inference_backend = "torch"
+    # The reference chunks from the graphs the folder holds: eager fp32 (which the runner's fp32 graphs
+    # match to 1e-5) or OpenVINO int8, whatever backend the checkpoint names (`auto` may take bf16 or int8).
+    config.inference_backend = "openvino_int8" if int8 else "torch"
     policy = CTVAMPolicy.from_pretrained(policy_path, config=config).eval()
+    if int8:
+        passed, why = int8_success.verdict(int8_success.read(policy_path), policy.model)
+        if not passed:
+            raise ValueError(f"ctvam-export --weights=int8: {why}. Run ctvam-bench int8-check --policy.path={policy_path} first.")
     pre, post = make_pre_post_processors(config, pretrained_path=str(policy_path))
     (normalizer,) = (s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
     (unnormalizer,) = (s for s in post.steps if isinstance(s, UnnormalizerProcessorStep))
@@ -70,7 +76,7 @@ def export_policy(policy_path: Path, output: Path) -> Path:
         primary=image, wrist=image if policy.wrist_key else None, state=torch.zeros(1, t, policy.state_dim),
         task_id=torch.zeros(1, dtype=torch.long),
     )  # fmt: skip
-    OpenVINOCTVAM(policy.model, "f32").export(example, output)
+    OpenVINOCTVAM(policy.model, "int8" if int8 else "f32").export(example, output)
     affine = {key: affine_map(normalizer, key) for key in (*cameras, OBS_STATE)}
     affine[ACTION] = affine_map(unnormalizer, ACTION)
     spec = {
@@ -78,7 +84,7 @@ def export_policy(policy_path: Path, output: Path) -> Path:
         "n_obs_steps": t, "chunk_size": config.chunk_size, "action_dim": policy.action_dim,
         "num_inference_steps": config.num_inference_steps,
         "inference_noise_scale": config.inference_noise_scale, "inpainting": config.inpainting, "affine": affine,
-        "source": str(policy_path),
+        "weights": "int8" if int8 else "fp32", "source": str(policy_path),
     }  # fmt: skip
     (output / "ctvam_export.json").write_text(json.dumps(spec, indent=1))
     shutil.copyfile(RUNNER, output / "ctvam_runner.py")

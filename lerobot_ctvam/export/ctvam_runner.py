@@ -31,6 +31,9 @@ import openvino
 
 JOINS = ("fci", "hard", "none")
 PARITY_TOLERANCE = 1e-5
+# An int8 folder's chunks match the export machine's to 1e-5 on that CPU; another instruction set (VNNI on
+# AVX2 or AVX-512, AMX) quantizes the activations its own way, within the bound `auto` holds int8 to.
+INT8_PARITY_TOLERANCE = 5e-2
 
 
 @functools.cache
@@ -189,6 +192,9 @@ def check(folder) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    gaps = check(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent)
+    folder = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent)
+    gaps = check(folder)
+    int8 = json.loads((folder / "ctvam_export.json").read_text()).get("weights") == "int8"
+    tolerance = INT8_PARITY_TOLERANCE if int8 else PARITY_TOLERANCE
     print("largest |runner - policy| over a chunk (normalised actions): " + ", ".join(f"{k} {v:.2e}" for k, v in gaps.items()))
-    sys.exit(0 if max(gaps.values()) <= PARITY_TOLERANCE else f"the runner differs from the policy by more than {PARITY_TOLERANCE}")
+    sys.exit(0 if max(gaps.values()) <= tolerance else f"the runner differs from the policy by more than {tolerance}")

@@ -253,15 +253,19 @@ class OpenVINOCTVAM:
 
     def export(self, obs: Observation, out_dir: Path) -> None:
         """Write the two graphs for `obs`'s shapes (batch 1 on an onboard computer) as OpenVINO IR:
-        out_dir/encoder.xml (+ .bin) and out_dir/velocity.xml, fp32 weights (`ctvam-export`)."""
-        inputs = encoder_inputs(obs)
-        save = _openvino().save_model
-        save(self._convert(lambda: _Encoder(self.model, obs.wrist is not None), inputs), out_dir / "encoder.xml", compress_to_fp16=False)
+        out_dir/encoder.xml (+ .bin) and out_dir/velocity.xml, fp32 weights, or int8 at precision int8
+        (`ctvam-export`)."""
         with torch.no_grad():
             memory = flatten_memory(self.model.encode(obs))
         actions = torch.zeros(obs.state.shape[0], self.model.config.chunk_size, self.model.action_dim)
-        velocity_inputs = (actions, torch.zeros(obs.state.shape[0]), *memory)
-        save(self._convert(lambda: _Velocity(self.model), velocity_inputs), out_dir / "velocity.xml", compress_to_fp16=False)
+        graphs = {
+            "encoder": (lambda: _Encoder(self.model, obs.wrist is not None), encoder_inputs(obs)),
+            "velocity": (lambda: _Velocity(self.model), (actions, torch.zeros(obs.state.shape[0]), *memory)),
+        }
+        for name, (make_module, inputs) in graphs.items():
+            graph = self._convert(make_module, inputs)
+            graph = compress_to_int8(graph) if self.precision == "int8" else graph
+            _openvino().save_model(graph, out_dir / f"{name}.xml", compress_to_fp16=False)
 
     def encode(self, obs: Observation) -> list[dict[str, KV]]:
         inputs = encoder_inputs(obs)
