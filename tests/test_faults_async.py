@@ -153,10 +153,13 @@ def test_a_process_with_a_stuck_inference_exits_on_sigint(how, returncode):
             child.kill()
             child.wait()
     stderr = child.stderr.read()
-    # An uncaught KeyboardInterrupt ends the with-block variant (Python exits by SIGINT); the handler's sys.exit(3).
-    assert code == returncode, stderr[-2000:]
+    # An uncaught KeyboardInterrupt ends the with-block variant; the handler's sys.exit(3) the other. Python exits
+    # by SIGINT after an uncaught KeyboardInterrupt, or with status 1 where an exit hook runs Python code
+    # (torch's dump_compile_times does once tabulate, a dependency of NNCF, is installed).
     if how == "with_block":
-        assert "KeyboardInterrupt" in stderr
+        assert code in (returncode, 1) and stderr.rstrip().endswith("KeyboardInterrupt"), stderr[-2000:]
+    else:
+        assert code == returncode, stderr[-2000:]
 
 
 BUSY_CHILD = """

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 from lerobot.configs.policies import PreTrainedConfig
+from tqdm import tqdm
 
 from lerobot_ctvam.bench.budget import EVAL_SEEDS, lerobot_eval
 from lerobot_ctvam.bench.publish import cpu_name
@@ -59,7 +60,7 @@ def bench_int8_check(args, out: Path) -> str:
     timings = chunk_timings(policy)
     counts = {task: {} for task in args.tasks.split(",")}
     out.mkdir(parents=True, exist_ok=True)
-    for label, backend in BACKENDS.items():
+    for label, backend in tqdm(BACKENDS.items(), desc="int8-check: lerobot-eval", unit="backend"):
         runs = out / f"eval_{label}"
         shutil.rmtree(runs, ignore_errors=True)  # always this checkpoint's own episodes
         groups = lerobot_eval(checkpoint, [f"--policy.inference_backend={backend}"], args.tasks, args.n_episodes,

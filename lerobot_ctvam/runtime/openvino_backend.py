@@ -102,7 +102,9 @@ def compress_to_int8(graph):
             "inference_backend='openvino_int8' needs NNCF to compress the graphs once: pip install "
             "'lerobot_policy_ctvam[openvino]' (or pip install nncf)."
         ) from error
-    nncf.set_log_level(logging.ERROR)  # its per-layer bit-width table
+    # Its per-layer bit-width table (not nncf.set_log_level: that also sets the level of every handler on
+    # its logger, the host application's among them).
+    logging.getLogger("nncf").setLevel(logging.ERROR)
     with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):  # its progress bar: seconds, once
         return nncf.compress_weights(graph, mode=nncf.CompressWeightsMode.INT8_ASYM)
 
