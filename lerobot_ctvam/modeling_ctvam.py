@@ -382,7 +382,10 @@ class CTVAMPolicy(PreTrainedPolicy):
         device, capabilities, flags = str(self.config.device or "cpu"), cpu_capabilities(), backend_choice.cpu_flags()
         int8_check = None  # read (from the Hub, for a Hub checkpoint) only where int8 could run fast
         if capabilities is not None and backend_choice.INT8_UNITS & flags:
-            int8_check = int8_success.verdict(self._checkpoint_source and int8_success.read(*self._checkpoint_source), self.model)
+            if not backend_choice.nncf_installed():
+                int8_check = (False, "NNCF is not installed (pip install 'lerobot_policy_ctvam[openvino]')")
+            else:
+                int8_check = int8_success.verdict(self._checkpoint_source and int8_success.read(*self._checkpoint_source), self.model)
         backends, left_out = backend_choice.candidates(capabilities, device, self.config.inference_autocast_bf16, flags, int8_check)
         if backends == ["torch"]:
             logger.info("CT-VAM inference backend (auto): torch (%s).", "; ".join(left_out))

@@ -117,6 +117,9 @@ def test_the_check_command_writes_the_record_that_auto_reads(tmp_path, monkeypat
     else:
         assert "not measured: openvino_int8: int8 failed its success check" in line
     assert "not measured: openvino_int8: no int8 units (VNNI or AMX)" in auto_line(frozenset({"avx2", "fma"}))
+    monkeypatch.setattr(backend_choice, "nncf_installed", lambda: False)
+    assert "not measured: openvino_int8: NNCF is not installed" in auto_line(vnni)
+    monkeypatch.setattr(backend_choice, "nncf_installed", lambda: True)
     (checkpoint / CHECK_FILE).write_text(json.dumps({**record, "weights": "0" * 64}))
     assert "not measured: openvino_int8: its openvino_int8_check.json checked other weights" in auto_line(vnni)
     (checkpoint / CHECK_FILE).unlink()

@@ -90,7 +90,7 @@ def bench_int8_check(args, out: Path) -> str:
         "",
         f"Chunk at batch 1 (median of 5): {figures}; int8's chunk against torch fp32's on the same noise: max |diff| "
         f"{timings[-1].max_abs_diff:.1e}.",
-        f"**int8 {'passed' if check['passed'] else 'failed'}** (written to {checkpoint / int8_success.CHECK_FILE}: "
+        f"**int8 {'passed' if check['passed'] else 'failed'}** (`{int8_success.CHECK_FILE}`, written beside the weights: "
         f"`--policy.inference_backend=auto` {'may now take' if check['passed'] else 'leaves out'} int8 for these weights "
         "where the CPU has VNNI or AMX and int8 measures fastest).",
     ]

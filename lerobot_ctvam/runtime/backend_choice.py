@@ -11,6 +11,7 @@ fp32 chunk on the same noise and where clearly faster than fp32 (`LOW_PRECISION_
 every candidate's figure and why a candidate was left out go to the log.
 """
 
+import importlib.util
 import logging
 import statistics
 import time
@@ -52,6 +53,11 @@ def cpu_flags() -> frozenset[str]:
         return frozenset()
     line = next((line for line in text.splitlines() if line.startswith("flags")), "")
     return frozenset(line.partition(":")[2].split())
+
+
+def nncf_installed() -> bool:
+    """Whether NNCF, which compresses the int8 graphs, is installed (found, not imported: that takes seconds)."""
+    return importlib.util.find_spec("nncf") is not None
 
 
 def candidates(
