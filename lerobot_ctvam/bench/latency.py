@@ -191,6 +191,9 @@ def p95(values: list[float]) -> float:
     return statistics.quantiles(values, n=20)[-1] if len(values) > 1 else values[0]
 
 
+# A chunk within this of eager fp32 computes what the paper's does (bf16 and int8 rows move it by ~1e-2).
+FP32_PARITY = 1e-5
+
 LATENCY_ROWS = [
     ("ctvam paper", 224),
     ("ctvam paper openvino", 224),
@@ -204,6 +207,8 @@ LATENCY_ROWS = [
     ("act", 224),
     ("multi_task_dit", 224),
 ]
+# The ways to compute the paper preset's chunk (the recomputing row is the caching baseline, not a way).
+LATENCY_PAPER_PATHS = [n for n, _ in LATENCY_ROWS if n.startswith("ctvam paper") and "recomputed" not in n]
 
 
 def backend_of(name: str) -> str:
@@ -294,6 +299,7 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     bars, medians = [], {}
+    exact = {}  # paper-preset rows that compute the fp32 chunk (eager, or within 1e-5 of it): name -> % of peak
     for name, image, backend, row in measured:
         if isinstance(row, str):
             lines.append(f"| {name} | {backend} | 2 x {image} px | | | not run: {row} | | | | | | | |")
@@ -308,7 +314,9 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
         )
         bars.append((f"{name} ({image} px)", med * 1e3, p95(row["times"]) * 1e3))
         medians[name] = med
-    paper = {n: m for n, m in medians.items() if n.startswith("ctvam paper") and "recomputed" not in n}
+        if name in LATENCY_PAPER_PATHS and "bf16" not in name and row.get("max_abs", 0.0) <= FP32_PARITY:
+            exact[name] = 100 * gflop / med / peak32
+    paper = {n: m for n, m in medians.items() if n in LATENCY_PAPER_PATHS}
     if paper and "act" in medians and "diffusion" in medians:
         fastest = min(paper, key=paper.get)
         lines += [
@@ -317,6 +325,11 @@ def bench_latency(repeats: int, img_dir: Path) -> str:
             f"{paper[fastest] / medians['act']:.2f} x ACT, {paper[fastest] / medians['diffusion']:.2f} x Diffusion "
             "(8 DDIM steps), same run.",
         ]
+        fp32 = min(exact, key=lambda n: medians[n])  # eager torch at least
+        lines.append(
+            f"Fastest paper-preset path with fp32 parity (max abs <= {FP32_PARITY:g}): {fp32}, {medians[fp32] * 1e3:.1f} "
+            f"ms per chunk, {exact[fp32]:.0f}% of the fp32 peak, {medians[fp32] / medians['diffusion']:.2f} x Diffusion."
+        )
     plot_latency(bars, img_dir / "latency.png", "Per-chunk inference latency, batch 1, CPU")
     lines += ["", "![Per-chunk latency](img/latency.png)"]
     return "\n".join(lines)
