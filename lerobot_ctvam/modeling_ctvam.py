@@ -390,6 +390,16 @@ class CTVAMPolicy(PreTrainedPolicy):
         if backends == ["torch"]:
             logger.info("CT-VAM inference backend (auto): torch (%s).", "; ".join(left_out))
             return "torch"
+        backend, why = backend_choice.choose(self._measure_backends(backends))
+        # The chosen backend's graphs stay compiled; the others' go.
+        self._openvino = {} if backend == "torch" else {PRECISIONS[backend]: self._openvino[PRECISIONS[backend]]}
+        if "openvino_int8" in backends:
+            why += f"; {int8_check[1]}"
+        logger.info("CT-VAM inference backend (auto): %s%s", why, "".join(f"; not measured: {r}" for r in left_out))
+        return backend
+
+    def _measure_backends(self, backends: list[str]) -> list[backend_choice.Measured]:
+        """Each backend's chunk at batch 1 on a blank observation and the same noise (`backend_choice.measure`)."""
         obs = self._blank_observation()
         noise = uniform_noise((1, self.config.chunk_size, self.action_dim))
         was_training = self.training
@@ -397,13 +407,7 @@ class CTVAMPolicy(PreTrainedPolicy):
         with torch.no_grad():
             measured = backend_choice.measure(lambda b: self.model.sample(obs, noise=noise.clone(), runtime=self._backend(b)), backends)
         self.train(was_training)
-        backend, why = backend_choice.choose(measured)
-        # The chosen backend's graphs stay compiled; the others' go.
-        self._openvino = {} if backend == "torch" else {PRECISIONS[backend]: self._openvino[PRECISIONS[backend]]}
-        if "openvino_int8" in backends:
-            why += f"; {int8_check[1]}"
-        logger.info("CT-VAM inference backend (auto): %s%s", why, "".join(f"; not measured: {r}" for r in left_out))
-        return backend
+        return measured
 
     def _blank_observation(self) -> Observation:
         """A batch-1 observation of this policy's shapes (zeros), for conversions and timings."""

@@ -65,7 +65,8 @@ def test_int8_passes_only_inside_fp32_s_interval_on_every_task():
 def test_the_verdict_says_why_int8_is_or_is_not_taken():
     model, _ = model_and_observation()
     tasks = {"push": {"fp32": [32, 50], "int8": [31, 50]}}
-    assert verdict(None, model) == (False, verdict(None, model)[1]) and "no int8 success check" in verdict(None, model)[1]
+    ok, why = verdict(None, model)
+    assert not ok and "no int8 success check" in why
     ok, why = verdict(int8_success.record(model, tasks), model)
     assert ok and why.startswith("int8 passed its success check: push 62.0%")
     ok, why = verdict(int8_success.record(model, {"push": {"fp32": [32, 50], "int8": [10, 50]}}), model)

@@ -14,15 +14,13 @@ import sys
 from importlib.metadata import version
 from pathlib import Path
 
-import torch
 from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
 from lerobot_ctvam.bench.budget import EVAL_SEEDS, lerobot_eval
 from lerobot_ctvam.bench.publish import cpu_name
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.runtime import backend_choice, int8_success
-from lerobot_ctvam.sampling.flow import uniform_noise
+from lerobot_ctvam.runtime import int8_success
 from lerobot_ctvam.stats import format_success
 
 BACKENDS = {"fp32": "openvino", "int8": "openvino_int8"}
@@ -37,16 +35,6 @@ def add_int8_check_args(sub) -> None:
     p.add_argument("--output_dir", default="outputs/bench", help="the runs go to OUTPUT_DIR/int8-check/")
 
 
-def chunk_timings(policy: CTVAMPolicy) -> list[backend_choice.Measured]:
-    """Each backend's chunk at batch 1 on a blank observation, the same noise, as `auto` measures them."""
-    obs = policy._blank_observation()
-    noise = uniform_noise((1, policy.config.chunk_size, policy.action_dim))
-    with torch.no_grad():
-        return backend_choice.measure(
-            lambda b: policy.model.sample(obs, noise=noise.clone(), runtime=policy._backend(b)), ["torch", *BACKENDS.values()]
-        )
-
-
 def bench_int8_check(args, out: Path) -> str:
     checkpoint = Path(args.policy_path)
     if not (checkpoint / "config.json").is_file():
@@ -57,7 +45,7 @@ def bench_int8_check(args, out: Path) -> str:
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.inference_backend = "torch"  # each backend is built and timed below
     policy = CTVAMPolicy.from_pretrained(checkpoint, config=config).eval()
-    timings = chunk_timings(policy)
+    timings = policy._measure_backends(["torch", *BACKENDS.values()])  # as `auto` measures them
     counts = {task: {} for task in args.tasks.split(",")}
     out.mkdir(parents=True, exist_ok=True)
     for label, backend in tqdm(BACKENDS.items(), desc="int8-check: lerobot-eval", unit="backend"):

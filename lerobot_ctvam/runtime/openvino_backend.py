@@ -265,8 +265,8 @@ class OpenVINOCTVAM:
             "velocity": (lambda: _Velocity(self.model), (actions, torch.zeros(obs.state.shape[0]), *memory)),
         }
         for name, (make_module, inputs) in graphs.items():
-            graph = self._convert(make_module, inputs)
-            graph = compress_to_int8(graph) if self.precision == "int8" else graph
+            key = (name, *(tuple(t.shape) for t in inputs))
+            graph, _ = self._graph(key, make_module, inputs, self.precision == "int8")
             _openvino().save_model(graph, out_dir / f"{name}.xml", compress_to_fp16=False)
 
     def encode(self, obs: Observation) -> list[dict[str, KV]]:
