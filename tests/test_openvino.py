@@ -13,7 +13,8 @@ ov = pytest.importorskip("openvino", reason="the [openvino] extra: pip install '
 from conftest import PRIMARY, default_sigint, tiny_batch, tiny_config
 from lerobot_ctvam.sampling.flow import uniform_noise
 from lerobot_ctvam.modeling_ctvam import CTVAMPolicy
-from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, cpu_capabilities, graph_cache_root
+from lerobot_ctvam.runtime import openvino_backend
+from lerobot_ctvam.runtime.openvino_backend import OpenVINOCTVAM, cpu_capabilities, graph_cache_root, weights_digest
 
 pytestmark = pytest.mark.slow  # OpenVINO conversions, 4-10 s each
 
@@ -186,6 +187,21 @@ def test_other_weights_are_converted_instead_of_served_a_saved_graph(tmp_path):
     retrained = OpenVINOCTVAM(model, "f32", tmp_path)
     assert (sampled(model, obs, noise, retrained) - sampled(model, obs, noise)).abs().max() <= 1e-3
     assert retrained.converted == 2
+
+
+def test_the_weights_are_hashed_again_only_after_a_write(monkeypatch):
+    model = pair()[0].model
+    original = {name: tensor.clone() for name, tensor in model.state_dict().items()}
+    hashes = []
+    sha256 = openvino_backend.hashlib.sha256
+    monkeypatch.setattr(openvino_backend.hashlib, "sha256", lambda: hashes.append(1) or sha256())
+    first = weights_digest(model)
+    assert weights_digest(model) == weights_digest(model) == first and len(hashes) == 1
+    with torch.no_grad():
+        model.head.bias.add_(0.5)
+    assert weights_digest(model) != first and len(hashes) == 2
+    model.load_state_dict(original)
+    assert weights_digest(model) == first and len(hashes) == 3
 
 
 def test_a_cache_that_cannot_be_written_only_costs_the_conversion(tmp_path, caplog):

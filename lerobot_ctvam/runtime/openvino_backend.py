@@ -150,11 +150,21 @@ def graph_key(model: CTVAM) -> str:
 
 
 def weights_digest(model: nn.Module) -> str:
-    """A digest of a model's weights alone (names, dtypes, shapes, values)."""
+    """A digest of a model's weights alone (names, dtypes, shapes, values).
+
+    Kept on the model and computed again only when a tensor was replaced or written in place (torch bumps
+    a tensor's version at every in-place write: optimizer steps, load_state_dict): `auto` builds up to three
+    backends and reads the int8 check, and hashing the paper preset's weights takes about 0.3 s each time."""
+    state = model.state_dict()
+    versions = tuple((name, tensor.data_ptr(), tensor._version) for name, tensor in state.items())
+    kept = getattr(model, "_weights_digest", None)
+    if kept is not None and kept[0] == versions:
+        return kept[1]
     digest = hashlib.sha256()
-    for name, tensor in model.state_dict().items():
+    for name, tensor in state.items():
         digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}".encode())
         digest.update(tensor.detach().cpu().reshape(-1).contiguous().view(torch.uint8).numpy())
+    model._weights_digest = (versions, digest.hexdigest())
     return digest.hexdigest()
 
 
