@@ -2,6 +2,7 @@
 
 import logging
 import re
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -81,6 +82,36 @@ def test_int8_is_chosen_where_fastest_within_its_bound():
     assert choose([*measured, Measured("openvino_int8", 13.0, 1e-2)])[0] == "openvino_bf16"
     backend, why = choose([*measured[:2], Measured("openvino_int8", 10.0, 2 * INT8_TOLERANCE)])
     assert backend == "openvino" and "beyond the int8 bound" in why
+
+
+def timed(monkeypatch, chunk_ms: dict[str, float]):
+    """A sample function whose chunks take chunk_ms[backend] on a fake clock, and the backends it ran, in order."""
+    clock, ran = [0.0], []
+    monkeypatch.setattr(backend_choice, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
+
+    def sample(backend):
+        ran.append(backend)
+        clock[0] += chunk_ms[backend] / 1000
+        return torch.zeros(1, 8, 4)
+
+    return sample, ran
+
+
+def test_torch_is_timed_last_and_stops_early_where_clearly_slower_than_openvino(monkeypatch):
+    sample, ran = timed(monkeypatch, {"torch": 520.0, "openvino": 330.0, "openvino_bf16": 224.0})
+    measured = backend_choice.measure(sample, ["torch", "openvino", "openvino_bf16"])
+    assert [m.backend for m in measured] == ["torch", "openvino", "openvino_bf16"]  # the log's order
+    assert [m.median_ms for m in measured] == pytest.approx([520.0, 330.0, 224.0])
+    # torch's warm-up first (the parity reference), then each backend's warm-up and timed chunks, torch's last:
+    # 520 ms > 1.5 x 330 ms, so torch stops after two timed chunks; bf16 is always timed in full.
+    assert ran == ["torch", *["openvino"] * 6, *["openvino_bf16"] * 6, "torch", "torch"]
+
+
+def test_every_chunk_is_timed_where_the_fp32_backends_are_close(monkeypatch):
+    sample, ran = timed(monkeypatch, {"torch": 400.0, "openvino": 330.0})
+    measured = backend_choice.measure(sample, ["torch", "openvino"])
+    assert ran.count("torch") == 6 and ran.count("openvino") == 6
+    assert choose(measured)[0] == "openvino"
 
 
 def test_a_policy_in_training_samples_in_torch_without_measuring(monkeypatch):

@@ -110,18 +110,31 @@ def choose(measured: list[Measured]) -> tuple[str, str]:
     return best.backend, f"{best.backend}, the fastest per chunk at batch 1: {figures}"
 
 
+# An fp32 backend whose first timed chunks take this many times the fastest fp32 median so far cannot be
+# chosen: it stops there (a paper-preset chunk in eager torch is about 0.5 s of a load on two cores).
+CLEARLY_SLOWER, FIRST_TIMED = 1.5, 2
+
+
 def measure(sample: Callable[[str], Tensor], backends: list[str], repeats: int = 5) -> list[Measured]:
-    """Time ``sample(backend)`` (one chunk, the same noise every call) for each backend, torch first."""
-    reference = None
-    measured = []
-    for backend in backends:
-        chunk = sample(backend)  # warm-up: converts and compiles an OpenVINO backend's graphs
-        reference = chunk if reference is None else reference
+    """Time ``sample(backend)`` (one chunk, the same noise every call) after a warm-up, for each backend; the
+    figures in the order of ``backends``. The first (torch) gives the parity reference and is timed last,
+    so that it can stop after FIRST_TIMED chunks where it is CLEARLY_SLOWER than an fp32 backend already
+    timed; bf16 and int8 are always timed in full (`choose` weighs them against fp32 within 10%)."""
+    reference = sample(backends[0])  # torch's warm-up
+    measured = {}
+    for backend in [*backends[1:], backends[0]]:
+        chunk = reference if backend == backends[0] else sample(backend)  # warm-up: converts and compiles the graphs
+        fastest_fp32 = min((m.median_ms for m in measured.values() if m.backend not in TOLERANCES), default=None)
         seconds = []
         for _ in range(repeats):
             start = time.perf_counter()
             sample(backend)
             seconds.append(time.perf_counter() - start)
+            if (
+                len(seconds) == FIRST_TIMED and fastest_fp32 is not None and backend not in TOLERANCES
+                and 1000 * statistics.median(seconds) > CLEARLY_SLOWER * fastest_fp32
+            ):
+                break
         diff = float((chunk - reference).abs().max())
-        measured.append(Measured(backend, 1000 * statistics.median(seconds), diff))
-    return measured
+        measured[backend] = Measured(backend, 1000 * statistics.median(seconds), diff)
+    return [measured[backend] for backend in backends]
