@@ -1,8 +1,10 @@
 """inference_backend='openvino': parity with eager torch on the same weights and noise."""
 
+import hashlib
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -193,8 +195,7 @@ def test_the_weights_are_hashed_again_only_after_a_write(monkeypatch):
     model = pair()[0].model
     original = {name: tensor.clone() for name, tensor in model.state_dict().items()}
     hashes = []
-    sha256 = openvino_backend.hashlib.sha256
-    monkeypatch.setattr(openvino_backend.hashlib, "sha256", lambda: hashes.append(1) or sha256())
+    monkeypatch.setattr(openvino_backend, "hashlib", SimpleNamespace(sha256=lambda: hashes.append(1) or hashlib.sha256()))
     first = weights_digest(model)
     assert weights_digest(model) == weights_digest(model) == first and len(hashes) == 1
     with torch.no_grad():
